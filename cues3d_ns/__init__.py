@@ -28,4 +28,26 @@ def _register_numpy_safe_globals() -> None:
     serialization.add_safe_globals([scalar, np.dtype, *dtype_classes])
 
 
+def _install_data_error_hook() -> None:
+    """Report bad user input (``LabelDataError``: a named file and its problem) without a traceback.
+
+    Such errors are raised before training starts, from inside ns-train's call stack; a one-line message naming
+    the file is what the user needs. Every other exception goes to the previous hook unchanged.
+    """
+    import sys
+
+    previous = sys.excepthook
+
+    def hook(exc_type, exc, tb):
+        from cues3d_ns.label_io import LabelDataError
+
+        if issubclass(exc_type, LabelDataError):
+            sys.stderr.write(f"cues3d: bad input: {exc}\n")
+            return
+        previous(exc_type, exc, tb)
+
+    sys.excepthook = hook
+
+
 _register_numpy_safe_globals()
+_install_data_error_hook()

@@ -1,0 +1,114 @@
+"""Time per training iteration: cues3d-tiny (phase 1 and phase 3) vs plain Nerfacto with the same sampling.
+
+    python benchmarks/iteration_time.py [--scene DIR] [--steps 30] [--warmup 5] [--device cpu]
+
+Builds each trainer in this process on the same generated scene (``cues3d synth`` at 160x120 unless --scene is
+given), runs ``Trainer.train_iteration`` (forward + backward + optimizer step; no eval, no logging) and prints a
+table. The Nerfacto baseline uses cues3d-tiny's exact Nerfacto settings (rays, samples, hash grids) and the same
+VanillaDataManager, so the difference is the instance head and its loss. Also times phase-2 rendering per view.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+from unittest import mock
+
+import torch
+
+
+def _nerfacto_like(config):
+    """The same TrainerConfig with Nerfacto's model/pipeline/datamanager (and no instance optimizer)."""
+    from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManagerConfig
+    from nerfstudio.models.nerfacto import NerfactoModelConfig
+    from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
+
+    from cues3d_ns.model import Cues3DModelConfig
+
+    m = config.pipeline.model
+    nerfacto_fields = {k: v for k, v in vars(m).items() if k in NerfactoModelConfig.__dataclass_fields__ and k != "_target"}
+    dm = config.pipeline.datamanager
+    config.pipeline = VanillaPipelineConfig(
+        datamanager=VanillaDataManagerConfig(
+            data=dm.data, dataparser=dm.dataparser, train_num_rays_per_batch=dm.train_num_rays_per_batch,
+            eval_num_rays_per_batch=dm.eval_num_rays_per_batch,
+        ),
+        model=NerfactoModelConfig(**nerfacto_fields),
+    )
+    config.optimizers = {k: v for k, v in config.optimizers.items() if k != "instance_field"}
+    assert not isinstance(config.pipeline.model, Cues3DModelConfig)
+    return config
+
+
+def _time_trainer(config, steps: int, warmup: int, phase: int | None = None) -> list[float]:
+    # Nerfacto would download AlexNet for LPIPS at construction; the benchmark never evaluates.
+    with mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None):
+        trainer = config.setup(local_rank=0, world_size=1)
+        trainer.setup()
+    if phase is not None:
+        trainer.pipeline.labels.phase.fill_(phase)
+    times = []
+    for step in range(warmup + steps):
+        t0 = time.perf_counter()
+        trainer.pipeline.train()
+        trainer.train_iteration(step)
+        times.append(time.perf_counter() - t0)
+    return times[warmup:], trainer
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", type=Path, default=None)
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--render-views", type=int, default=3)
+    args = parser.parse_args()
+
+    from cues3d_ns.cli import train_config
+    from cues3d_ns.synth import generate_scene
+
+    tmp = Path(tempfile.mkdtemp(prefix="cues3d-bench-"))
+    scene = args.scene or tmp / "scene"
+    if args.scene is None:
+        generate_scene(scene, frames=100, width=160, height=120, progress=False)
+    torch.manual_seed(0)
+
+    def tiny():
+        return train_config(scene, tmp / "runs", method="cues3d-tiny", device=args.device)
+
+    rows = []
+    t_base, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup)
+    rows.append(("nerfacto, cues3d-tiny sampling", t_base))
+    t_p1, trainer = _time_trainer(tiny(), args.steps, args.warmup, phase=1)
+    rows.append(("cues3d-tiny phase 1 (Hungarian)", t_p1))
+    t_p3, _ = _time_trainer(tiny(), args.steps, args.warmup, phase=3)
+    rows.append(("cues3d-tiny phase 3 (cross-entropy)", t_p3))
+
+    base = statistics.median(t_base)
+    print(f"\ndevice={args.device} threads={torch.get_num_threads()} steps={args.steps} (after {args.warmup} warm-up) "
+          f"rays/step={tiny().pipeline.datamanager.train_num_rays_per_batch}")
+    print(f"{'configuration':40s} {'median ms/step':>15s} {'mean ms/step':>13s} {'vs nerfacto':>12s}")
+    for name, t in rows:
+        med = statistics.median(t)
+        print(f"{name:40s} {med * 1e3:15.1f} {statistics.mean(t) * 1e3:13.1f} {med / base - 1:+11.0%}")
+
+    pipeline = trainer.pipeline
+    cams = pipeline.datamanager.train_dataset.cameras
+    render_times = []
+    for i in range(args.render_views):
+        t0 = time.perf_counter()
+        pipeline.model.render_depth_and_instances(pipeline.model.refined_train_camera(cams, i))
+        render_times.append(time.perf_counter() - t0)
+    px = int(cams.height[0]) * int(cams.width[0])
+    per_view = statistics.median(render_times)
+    print(f"{'phase-2 render (depth + instance) per view':40s} {per_view * 1e3:15.1f} ms  "
+          f"({px / per_view:,.0f} rays/s, {len(cams)} views → {per_view * len(cams):.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

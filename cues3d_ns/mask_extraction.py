@@ -1,0 +1,126 @@
+"""Phase 2, first half: NeRF-rendered 3D masks (paper Sec. 3.3.1) and the ID correction M̃ (no nerfstudio imports).
+
+Per training view n the model renders a depth map D_n and an instance map M̄_n (consistent IDs, rough masks);
+the 2D masks M_n (accurate, inconsistent IDs) are each filled with the rendered ID they overlap most (M̂_n, paper
+Eq. 4), and each mask's pixels are back-projected with D_n into the model's world frame. Masks are then grouped
+by their M̂ ID for disambiguation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Sequence, Tuple
+
+import numpy as np
+
+
+def majority_rendered_ids(mask_map: np.ndarray, rendered_ids: np.ndarray) -> np.ndarray:
+    """For every mask t of ``mask_map`` (1..T), the rendered ID u with the largest overlap (paper Eq. 4).
+
+    Returns an array ``out`` of length T + 1 with ``out[t] = argmax_u |[M̄ = u] ∩ [M = t]|`` (ties → smaller u);
+    ``out[0] = 0``. IDs of masks with no pixels are 0.
+    """
+    t = mask_map.ravel().astype(np.int64)
+    u = rendered_ids.ravel().astype(np.int64)
+    num_t = int(t.max(initial=0)) + 1
+    num_u = int(u.max(initial=0)) + 1
+    counts = np.bincount(t * num_u + u, minlength=num_t * num_u).reshape(num_t, num_u)
+    out = counts.argmax(axis=1)  # argmax returns the first maximum → the smaller ID on ties
+    out[counts.sum(axis=1) == 0] = 0
+    out[0] = 0
+    return out
+
+
+@dataclass
+class MaskSet:
+    """All 2D masks of the training views as 3D point sets, in frame order (the input of ``disambiguate``)."""
+
+    points: List[np.ndarray] = field(default_factory=list)
+    """(Q_l, 3) float32 points of each mask, in the model's frame."""
+    group_ids: List[int] = field(default_factory=list)
+    """Rendered (M̂) ID of each mask."""
+    frame: List[int] = field(default_factory=list)
+    """Training image index of each mask."""
+    mask_id: List[int] = field(default_factory=list)
+    """ID of the mask in that image's label map."""
+    area: List[int] = field(default_factory=list)
+    """Pixel count of the mask."""
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def add_frame(self, frame: int, mask_map: np.ndarray, rendered_ids: np.ndarray, points: np.ndarray,
+                  valid: np.ndarray | None = None, voxel_size: float | None = None) -> None:
+        """Add the masks of one view.
+
+        Args:
+            mask_map: (H, W) per-image mask IDs (0 = none).
+            rendered_ids: (H, W) rendered instance argmax.
+            points: (H, W, 3) back-projected surface point of every pixel.
+            valid: optional (H, W) bool of pixels with a usable depth (e.g. enough opacity).
+            voxel_size: if given, keep one point per occupied voxel per mask already here, which bounds memory for
+                hundreds of 640x480 views; ``disambiguate`` voxelizes with the same grid, so this is lossless for
+                voxel-centre representatives.
+        """
+        from cues3d_ns.disambiguation import voxel_downsample  # local: keep this module importable alone
+
+        majority = majority_rendered_ids(mask_map, rendered_ids)
+        flat_ids = mask_map.ravel().astype(np.int64)
+        flat_pts = points.reshape(-1, 3).astype(np.float32)
+        keep = flat_ids > 0
+        if valid is not None:
+            keep &= valid.ravel()
+        order = np.argsort(flat_ids[keep], kind="stable")
+        ids_sorted = flat_ids[keep][order]
+        pts_sorted = flat_pts[keep][order]
+        present, starts = np.unique(ids_sorted, return_index=True)
+        ends = np.append(starts[1:], len(ids_sorted))
+        areas = np.bincount(flat_ids, minlength=len(majority))
+        for t, s, e in zip(present.tolist(), starts.tolist(), ends.tolist()):
+            pts = pts_sorted[s:e]
+            if voxel_size:
+                pts = voxel_downsample(pts, voxel_size).astype(np.float32)
+            self.points.append(pts)
+            self.group_ids.append(int(majority[t]))
+            self.frame.append(frame)
+            self.mask_id.append(t)
+            self.area.append(int(areas[t]))
+
+
+def corrected_maps(
+    mask_maps: Sequence[np.ndarray],
+    masks: MaskSet,
+    new_ids: np.ndarray,
+    max_instances: int,
+) -> Tuple[List[np.ndarray], dict]:
+    """Rewrite the per-image maps into M̃ with globally unique IDs 1..K, K <= ``max_instances``.
+
+    Instances are numbered by decreasing total pixel area over all views, and only the ``max_instances`` largest
+    are kept (the others' pixels become 0, i.e. unlabeled), because the field has only U - 1 non-empty slots.
+    Masks that were not in ``masks`` (no valid pixel) also become 0.
+    """
+    new_ids = np.asarray(new_ids, dtype=np.int64)
+    areas = np.asarray(masks.area, dtype=np.int64)
+    unique_ids, inverse = np.unique(new_ids, return_inverse=True)
+    total_area = np.bincount(inverse, weights=areas, minlength=len(unique_ids))
+    order = np.lexsort((unique_ids, -total_area))  # largest first, ties by ID: deterministic
+    rank = np.empty(len(unique_ids), dtype=np.int64)
+    rank[order] = np.arange(1, len(unique_ids) + 1)
+    global_ids = rank[inverse]
+    global_ids[global_ids > max_instances] = 0
+
+    lut_by_frame = {}
+    for frame, mask_id, gid in zip(masks.frame, masks.mask_id, global_ids.tolist()):
+        lut_by_frame.setdefault(frame, {})[mask_id] = gid
+    out = []
+    for n, m in enumerate(mask_maps):
+        lut = np.zeros(int(m.max(initial=0)) + 1, dtype=np.int16)
+        for mask_id, gid in lut_by_frame.get(n, {}).items():
+            lut[mask_id] = gid
+        out.append(lut[m.astype(np.int64)])
+    stats = {
+        "instances": int(min(len(unique_ids), max_instances)),
+        "instances_before_cap": int(len(unique_ids)),
+        "instances_dropped": int(max(0, len(unique_ids) - max_instances)),
+    }
+    return out, stats

@@ -1,0 +1,196 @@
+"""Cues3D pipeline: owns the checkpointed label maps and runs the phase switch (paper Sec. 3.3-3.4).
+
+Phase 1 (steps < ``phase_switch_step``): Hungarian loss on per-image mask IDs, rays of a step from one image.
+Phase 2 (a training callback at ``phase_switch_step``): render depth + instance IDs of every training view, build
+the 3D masks, disambiguate them into global instances, rewrite the label maps (M̃).
+Phase 3 (the rest): cross-entropy on rays from all images against M̃.
+
+The phase is part of the checkpoint (``LabelStore.phase``), so a run resumed after the switch continues phase 3
+with the corrected maps and never re-runs phase 2.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Type
+
+import cv2
+import numpy as np
+import torch
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from torch.cuda.amp.grad_scaler import GradScaler
+
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils import writer
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from cues3d_ns.datamanager import Cues3DDataManager, Cues3DDataManagerConfig
+from cues3d_ns.disambiguation import disambiguate
+from cues3d_ns.label_store import LabelStore
+from cues3d_ns.mask_extraction import MaskSet, corrected_maps
+from cues3d_ns.model import PHASE_CROSS_ENTROPY, PHASE_HUNGARIAN, Cues3DModel, Cues3DModelConfig
+
+
+@dataclass
+class Cues3DPipelineConfig(VanillaPipelineConfig):
+    """Cues3D pipeline: the three training phases."""
+
+    _target: Type = field(default_factory=lambda: Cues3DPipeline)
+    datamanager: Cues3DDataManagerConfig = field(default_factory=Cues3DDataManagerConfig)
+    """Datamanager (images + instance masks)."""
+    model: Cues3DModelConfig = field(default_factory=Cues3DModelConfig)
+    """Model (Nerfacto + instance field)."""
+    phase_switch_step: int = 20000
+    """Step at which phase 2 runs and the loss switches from Hungarian matching to cross-entropy (paper: 20k of 30k)."""
+    skip_disambiguation: bool = False
+    """Ablation 'w/o instance disambiguation': phase 3 trains on the rendered-ID maps M̂ without split/merge."""
+    voxel_size: float = 0.05
+    """Voxel size of the 3D masks, in metres of the captured scene (paper: 0.05)."""
+    match_distance: float = 0.075
+    """tau_d: nearest-neighbour match distance between 3D masks, in metres (paper: 0.075)."""
+    min_matches: int = 50
+    """tau_n: matched-point count that joins two masks regardless of relative overlap (paper: 50)."""
+    metres_per_unit: float = 1.0
+    """Metres per unit of the input poses (1 for ScanNet/ScanNet++/Replica; set it for COLMAP, whose scale is arbitrary)."""
+    min_accumulation: float = 0.5
+    """Pixels whose rendered opacity is below this have no reliable depth and are left out of the 3D masks."""
+    save_corrected_maps: bool = True
+    """Write the corrected maps M̃ as 16-bit PNGs into the run directory (for inspection)."""
+
+
+class Cues3DPipeline(VanillaPipeline):
+    """VanillaPipeline + label maps + the phase-2 callback."""
+
+    config: Cues3DPipelineConfig
+    datamanager: Cues3DDataManager
+    _model: Cues3DModel
+
+    def __init__(self, config: Cues3DPipelineConfig, device: str,
+                 test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0,
+                 grad_scaler: Optional[GradScaler] = None) -> None:
+        super().__init__(config, device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
+                         grad_scaler=grad_scaler)
+        self.labels = LabelStore()
+        if test_mode != "inference":
+            # Validate and read every training mask now, before the first step (errors name the file).
+            maps, _ = self.datamanager.read_instance_maps(max_ids=self.model.config.num_instances - 1)
+            self.labels.set_maps(maps)
+        self.labels.to(device)
+        self.datamanager.attach_label_store(self.labels)
+        self.run_dir: Optional[Path] = None
+
+    @property
+    def phase(self) -> int:
+        return int(self.labels.phase)
+
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        callbacks = super().get_training_callbacks(training_callback_attributes)
+        trainer = training_callback_attributes.trainer
+        if trainer is not None:
+            self.run_dir = Path(trainer.base_dir)
+
+        def switch_phase(step: int) -> None:
+            if self.phase == PHASE_HUNGARIAN and step >= self.config.phase_switch_step:
+                self.run_phase2(step=step)
+
+        callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                                          update_every_num_iters=1, func=switch_phase))
+        return callbacks
+
+    # ------------------------------------------------------------------ phase 2
+    def scene_scale(self) -> float:
+        """Model units per metre: nerfstudio rescales the poses by ``dataparser_scale``."""
+        scale = float(self.datamanager.train_dataparser_outputs.dataparser_scale)
+        return scale / self.config.metres_per_unit
+
+    def extract_masks(self, mask_maps: List[np.ndarray]) -> MaskSet:
+        """Render depth + instance IDs of every training view and back-project every 2D mask (paper Sec. 3.3.1)."""
+        cameras = self.datamanager.train_dataset.cameras
+        voxel = self.config.voxel_size * self.scene_scale()
+        masks = MaskSet()
+        columns = (TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TimeRemainingColumn())
+        with Progress(*columns, console=CONSOLE, transient=True) as progress:
+            task = progress.add_task("Phase 2: rendering 3D masks", total=len(cameras))
+            for i in range(len(cameras)):
+                camera = self.model.refined_train_camera(cameras, i)
+                rendered = self.model.render_depth_and_instances(camera)
+                masks.add_frame(
+                    i,
+                    mask_maps[i],
+                    rendered["instance_id"].numpy(),
+                    rendered["points"].numpy(),
+                    valid=rendered["accumulation"].numpy() >= self.config.min_accumulation,
+                    voxel_size=voxel,
+                )
+                progress.advance(task)
+        return masks
+
+    def disambiguate_masks(self, masks: MaskSet) -> np.ndarray:
+        """Global instance ID per mask (or the rendered group ID itself for the ablation)."""
+        if self.config.skip_disambiguation:
+            return np.asarray(masks.group_ids, dtype=np.int64)
+        scale = self.scene_scale()
+        return disambiguate(
+            masks.points,
+            np.asarray(masks.group_ids, dtype=np.int64),
+            voxel_size=self.config.voxel_size * scale,
+            match_distance=self.config.match_distance * scale,
+            min_matches=self.config.min_matches,
+        )
+
+    @torch.no_grad()
+    def run_phase2(self, step: int = 0, output_dir: Optional[Path] = None, apply: bool = True,
+                   mask_maps: Optional[List[np.ndarray]] = None) -> Dict[str, float]:
+        """Phase 2: 3D mask extraction + disambiguation + ID correction; switches to phase 3 when ``apply``.
+
+        ``mask_maps`` are the per-image 2D masks M_n (default: the store's maps, which are M_n during phase 1).
+        """
+        CONSOLE.rule(f"Cues3D phase 2 at step {step}")
+        old_maps = mask_maps if mask_maps is not None else self.labels.all_maps()
+        t0 = time.perf_counter()
+        masks = self.extract_masks(old_maps)
+        t1 = time.perf_counter()
+        new_ids = self.disambiguate_masks(masks)
+        t2 = time.perf_counter()
+        new_maps, cstats = corrected_maps(old_maps, masks, new_ids, max_instances=self.model.config.num_instances - 1)
+        stats = {
+            "step": step,
+            "masks": len(masks),
+            "groups": int(len(set(masks.group_ids))),
+            "instances": cstats["instances"],
+            "instances_before_cap": cstats["instances_before_cap"],
+            "instances_dropped": cstats["instances_dropped"],
+            "skip_disambiguation": bool(self.config.skip_disambiguation),
+            "extraction_seconds": round(t1 - t0, 2),
+            "disambiguation_seconds": round(t2 - t1, 2),
+        }
+        if apply:
+            self.labels.set_maps(new_maps)
+            self.labels.phase.fill_(PHASE_CROSS_ENTROPY)
+            self.labels.num_instances.fill_(cstats["instances"])
+        CONSOLE.print(
+            f"Phase 2: {stats['masks']} masks in {stats['groups']} rendered groups → {stats['instances']} instances "
+            f"(extraction {stats['extraction_seconds']} s, disambiguation {stats['disambiguation_seconds']} s)"
+        )
+        for key in ("masks", "groups", "instances", "extraction_seconds", "disambiguation_seconds"):
+            writer.put_scalar(name=f"Phase2/{key}", scalar=stats[key], step=step)
+        out = output_dir or self.run_dir
+        if out is not None:
+            out = Path(out)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "phase2_summary.json").write_text(json.dumps(stats, indent=2))
+            np.savez_compressed(out / "phase2_masks.npz", frame=np.asarray(masks.frame), mask_id=np.asarray(masks.mask_id),
+                                group_id=np.asarray(masks.group_ids), new_id=np.asarray(new_ids), area=np.asarray(masks.area))
+            if self.config.save_corrected_maps:
+                self.write_label_pngs(new_maps, out / "corrected_instances")
+        return stats
+
+    def write_label_pngs(self, maps: List[np.ndarray], folder: Path) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, m in zip(self.datamanager.train_dataparser_outputs.image_filenames, maps):
+            cv2.imwrite(str(folder / f"{Path(name).stem}.png"), m.astype(np.uint16))

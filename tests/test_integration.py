@@ -1,0 +1,136 @@
+"""End to end on CPU: generated scene → ns-train cues3d-tiny through the phase switch → checkpoint → resume → ns-render.
+
+Runs the real nerfstudio command-line tools in subprocesses, exactly as a user would (a few iterations only).
+"""
+
+import gzip
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200"}
+
+# 8 iterations: phase 1 for steps 0-4, phase 2 before step 5, phase 3 for 5-7; checkpoints every 4 steps.
+TRAIN_ARGS = [
+    "--machine.device-type", "cpu", "--vis", "tensorboard", "--max-num-iterations", "8",
+    "--pipeline.phase-switch-step", "5", "--steps-per-save", "4", "--save-only-latest-checkpoint", "False",
+    "--steps-per-eval-batch", "1000",
+    "--steps-per-eval-image", "1000", "--pipeline.datamanager.train-num-rays-per-batch", "512",
+    # After 5 steps almost nothing is opaque yet; keep every pixel so phase 2 has masks to group.
+    "--pipeline.min-accumulation", "0.0",
+]
+
+
+def run(cmd, timeout=600, check=True):
+    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{cmd[0]} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    out = tmp_path_factory.mktemp("scene")
+    run([BIN / "cues3d", "synth", "--output", out, "--frames", "12", "--width", "64", "--height", "48"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(scene, tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    proc = run([BIN / "ns-train", "cues3d-tiny", "--data", scene, "--output-dir", runs, "--timestamp", "first", *TRAIN_ARGS])
+    run_dir = next(runs.rglob("first"))
+    return run_dir, proc.stdout + proc.stderr
+
+
+def _checkpoint_steps(run_dir):
+    return sorted(int(re.search(r"step-(\d+)", p.name).group(1)) for p in (run_dir / "nerfstudio_models").glob("*.ckpt"))
+
+
+def test_training_runs_all_three_phases(trained):
+    run_dir, log = trained
+    assert "Cues3D phase 2 at step 5" in log
+    assert _checkpoint_steps(run_dir)[-1] == 7
+    summary = (run_dir / "phase2_summary.json").read_text()
+    assert '"masks"' in summary
+    import json
+
+    stats = json.loads(summary)
+    assert stats["masks"] > 0 and stats["instances"] > 0
+    # M̃ written for inspection: one 16-bit PNG per training image, IDs within 1..U-1.
+    pngs = sorted((run_dir / "corrected_instances").glob("*.png"))
+    assert len(pngs) == 10  # 80 % of 12 frames at equal intervals: ceil(9.6) = 10 training frames
+    m = cv2.imread(str(pngs[0]), cv2.IMREAD_UNCHANGED)
+    assert m.dtype == np.uint16 and m.max() <= 199
+
+
+def test_checkpoint_holds_phase_and_corrected_labels(trained):
+    run_dir, _ = trained
+    # torch >= 2.6 loads with weights_only=True; importing the plugin makes nerfstudio's numpy scalars loadable.
+    import cues3d_ns  # noqa: F401
+
+    state = torch.load(run_dir / "nerfstudio_models" / "step-000000007.ckpt", map_location="cpu")
+    pipe = state["pipeline"]
+    assert int(pipe["labels.phase"]) == 3
+    assert int(pipe["labels.num_instances"]) > 0
+    assert pipe["labels.labels"].dtype == torch.int16
+    assert not any(k.startswith("datamanager._label_store") for k in pipe)  # saved once, by the pipeline
+    early = torch.load(run_dir / "nerfstudio_models" / "step-000000004.ckpt", map_location="cpu")["pipeline"]
+    assert int(early["labels.phase"]) == 1
+
+
+def test_resume_after_switch_continues_phase3_and_stops_at_last_step(trained, scene, tmp_path):
+    run_dir, _ = trained
+    proc = run([BIN / "ns-train", "cues3d-tiny", "--data", scene, "--output-dir", tmp_path, "--timestamp", "resumed",
+                *TRAIN_ARGS, "--max-num-iterations", "10", "--load-dir", run_dir / "nerfstudio_models"])
+    log = proc.stdout + proc.stderr
+    assert "phase 2 at step" not in log  # labels and phase came from the checkpoint
+    resumed = next(tmp_path.rglob("resumed"))
+    assert _checkpoint_steps(resumed)[-1] == 9  # not 7 + 10 (nerfstudio 1.1.5 overshoots)
+
+
+def test_resume_before_switch_runs_phase2(trained, scene, tmp_path):
+    run_dir, _ = trained
+    only_early = tmp_path / "ckpt"
+    only_early.mkdir()
+    shutil.copy(run_dir / "nerfstudio_models" / "step-000000004.ckpt", only_early)
+    proc = run([BIN / "ns-train", "cues3d-tiny", "--data", scene, "--output-dir", tmp_path, "--timestamp", "early",
+                *TRAIN_ARGS, "--load-dir", only_early])
+    assert "Cues3D phase 2 at step 5" in proc.stdout + proc.stderr
+
+
+def test_ns_render_dataset_instance_outputs(trained, tmp_path):
+    run_dir, _ = trained
+    out = tmp_path / "renders"
+    run([BIN / "ns-render", "dataset", "--load-config", run_dir / "config.yml", "--output-path", out, "--split", "test",
+         "--rendered-output-names", "instance_rgb", "raw-instance_id", "instance_accumulation"])
+    rgb = sorted(out.rglob("instance_rgb/*"))
+    raw = sorted(out.rglob("raw-instance_id/*"))
+    assert len(rgb) == 2 and len(raw) == 2  # the 2 held-out frames
+    image = cv2.imread(str(rgb[0]))
+    assert image.shape[:2] == (48, 64)
+    with gzip.open(raw[0], "rb") as f:  # ns-render writes raw-* outputs as .npy.gz
+        ids = np.load(f)
+    assert ids.shape[:2] == (48, 64) and np.allclose(ids, ids.round()) and ids.max() < 200
+
+
+def test_bad_mask_fails_before_training_with_file_named(scene, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(scene, broken)
+    target = sorted((broken / "instances").glob("*.png"))[0]
+    cv2.imwrite(str(target), np.zeros((48, 64, 3), np.uint8))  # RGB instead of a label map
+    proc = run([BIN / "ns-train", "cues3d-tiny", "--data", broken, "--output-dir", tmp_path / "runs", *TRAIN_ARGS],
+               check=False, timeout=300)
+    assert proc.returncode != 0
+    assert f"{target}: instance mask has 3 channels (RGB)" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not list((tmp_path / "runs").rglob("*.ckpt"))

@@ -1,0 +1,62 @@
+"""nerfstudio discovers both methods, their settings are the paper's, and --help documents every option."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from nerfstudio.plugins.registry import discover_methods
+
+
+def test_methods_are_discovered():
+    methods, descriptions = discover_methods()
+    assert {"cues3d", "cues3d-tiny"} <= set(methods)
+    assert "Cues3D" in descriptions["cues3d"]
+
+
+def test_paper_settings():
+    methods, _ = discover_methods()
+    paper = methods["cues3d"]
+    assert paper.max_num_iterations == 30000
+    assert paper.pipeline.phase_switch_step == 20000
+    m = paper.pipeline.model
+    assert m.num_instances == 200 and m.instance_hidden_layers == 4 and m.instance_layer_width == 256
+    assert m.instance_samples_per_ray == 0  # exact volume rendering of the instance logits
+    p = paper.pipeline
+    assert (p.voxel_size, p.match_distance, p.min_matches) == (0.05, 0.075, 50)
+    assert p.datamanager.dataparser.train_split_fraction == 0.8
+
+
+def test_tiny_keeps_phase_proportions_and_thresholds():
+    methods, _ = discover_methods()
+    tiny = methods["cues3d-tiny"]
+    assert tiny.pipeline.phase_switch_step / tiny.max_num_iterations == 2 / 3
+    assert tiny.pipeline.model.num_instances == 200
+    assert (tiny.pipeline.voxel_size, tiny.pipeline.match_distance, tiny.pipeline.min_matches) == (0.05, 0.075, 50)
+
+
+def test_instance_field_is_four_hidden_layers_of_256():
+    from cues3d_ns.instance_field import InstanceField
+
+    field = InstanceField(num_instances=200, num_layers=5, layer_width=256, num_levels=4, log2_hashmap_size=12,
+                          implementation="torch")
+    linears = [m for m in field.mlp.modules() if m.__class__.__name__ == "Linear"]
+    assert [lin.out_features for lin in linears] == [256, 256, 256, 256, 200]
+
+
+def test_ns_train_help_documents_cues3d_options():
+    env = {**os.environ, "COLUMNS": "250", "PYTHONWARNINGS": "ignore"}
+    out = subprocess.run([str(Path(sys.executable).parent / "ns-train"), "cues3d", "--help"], capture_output=True,
+                         text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = " ".join(out.stdout.split())
+    for flag, words in {
+        "--pipeline.phase-switch-step": "loss switches from Hungarian",
+        "--pipeline.skip-disambiguation": "w/o instance disambiguation",
+        "--pipeline.voxel-size": "metres of the captured scene",
+        "--pipeline.model.num-instances": "number of instance slots",
+        "--pipeline.model.instance-hidden-layers": "Hidden layers of the instance MLP",
+        "--pipeline.datamanager.instance-dir": "instance masks",
+    }.items():
+        assert flag in text, flag
+        assert words in text, words
