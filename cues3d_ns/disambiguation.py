@@ -1,0 +1,722 @@
+"""3D instance identity disambiguation (Cues3D, Sec. 3.3, Algorithm 1).
+
+After phase 1 every 2D mask carries the instance ID ``u`` that the NeRF renders for it, and the
+masks that share one ID form a group ``G_u``.  Look-alike objects in different places often share
+an ID, so each group is split into real objects here, using the masks' back-projected 3D points.
+
+Per group (groups never interact) the masks are merged along a pairwise tree in frame order:
+
+* every mask ``P_l`` is voxelized and each of its points is labelled with its mask index ``l``;
+* round ``r`` merges clouds ``(0, 1), (2, 3), ...``; an odd last cloud passes through unchanged;
+  rounds repeat until one cloud is left;
+* merging ``A = P_{2l-1}`` and ``B = P_{2l}``: every point of ``B`` looks up its nearest neighbour
+  in ``A``; the pair is *matched* when the distance is strictly below ``match_distance``.  Matched
+  pairs are counted per label pair ``(la, lb)`` into ``o_ab``; with
+  ``less = min(|A == la|, |B == lb|)`` the labels are joined when
+  ``o_ab > less / 2  or  o_ab > min_matches`` (the second rule rescues large objects such as beds,
+  whose views overlap by many points but by less than half of the smaller view);
+* joined ``B`` labels are relabelled to their ``A`` label, the index sets ``Z`` are united
+  (union-find over mask indices) and the merged cloud ``A u B`` becomes the next round's input.
+
+The result gives every 2D mask a globally unique instance ID, so that phase 3 can supervise the
+instance field with consistent labels ("3D Masks ID Correction").
+
+Design choices (documented where the paper is silent or ambiguous)
+--------------------------------------------------------------------
+* **Representative point.**  A voxel of size ``voxel_size`` is represented by the *mean* of the
+  raw points of that label inside it, and carries their count as a weight.  Re-voxelizing a
+  merged cloud per ``(voxel, label)`` combines duplicates with the weighted mean, so at every
+  stage the cloud of a label is exactly "the voxel-mean down-sampling of the union of the raw
+  points of all masks with that label" -- a definition that does not depend on the merge history.
+  Means keep real geometry (SAM3D keeps one real point per voxel); voxel centres would put all
+  points on a lattice, where distances take a few discrete values and a threshold that equals one
+  of them (e.g. ``match_distance == voxel_size``) flips under floating-point rounding, and where
+  exact nearest-neighbour ties between labels are common and broken arbitrarily by the k-d tree.
+* **Label sizes** ``|A == la|`` are counted in voxels of the current clouds (both clouds are
+  voxelized, as in the paper), measured once per comparison, *before* any relabelling.  The
+  pseudo-code relabels inside the loop over pairs, which would make later sizes depend on the
+  dictionary order; taking a snapshot makes the rule order-independent.
+* **One ``lb`` qualifying for several ``la``.**  The paper relabels ``B``'s points ``lb -> la``;
+  once relabelled, a second qualifying ``la`` finds no ``lb`` points left, so a literal reading
+  joins ``lb`` to the *first* qualifying ``la``.  We make that choice deterministic and sensible:
+  among the qualifying ``la`` the one with the largest overlap wins (tie: smaller label).  This is
+  ``multi_match="best"`` (default).  ``multi_match="union"`` instead unites ``lb`` with *all*
+  qualifying ``la`` (transitively): that repairs an object split into two ``A`` labels (two
+  labels that sit in one cloud are never compared again, so only a bridging ``lb`` can join
+  them), but it also lets one under-segmented mask that covers two touching look-alikes chain
+  them into one instance.  Since wrongly merged instances cannot be undone later while a split
+  object only costs a duplicate ID, the paper-faithful ``"best"`` is the default.
+* **Direction.**  Only ``B -> A`` queries are made, as in Alg. 1.  (SAM3D also runs ``A -> B``.)
+* **Thresholds.**  The paper's strict ``o_ab > less / 2`` is used; the reference notes describe
+  SAM3D's ``overlap >= 0.5 * min(...)``.  We follow the paper (evaluated exactly in integers as
+  ``2 * o_ab > less``).  SAM3D also drops labels with < 50 points at every level; we drop nothing,
+  because every 2D mask needs an ID.
+* **Empty masks** (no finite points) never enter the tree -- they carry no geometry and including
+  them would only shift the pairing of the others -- and each gets its own new ID.  Non-finite
+  points (NaN/inf depth) are ignored.
+* **Units.**  All three geometric parameters are in the units of ``points``; voxel keys are
+  ``floor(p / voxel_size)``.  Scaling points and both distances by ``s`` gives the same result,
+  which is how the model converts the paper's metres into nerfstudio's rescaled frame.
+
+Implementation
+--------------
+Everything per point is vectorized.  Voxelization counts points into per-mask dense voxel grids
+with ``np.bincount`` (falling back to one sort of packed int64 keys when a mask's box is mostly
+empty), in chunks of consecutive masks so temporaries stay bounded.  A comparison builds one
+k-d tree on ``A`` (skipped when the two clouds' boxes are further apart than the match
+distance), counts overlaps with ``np.unique`` on packed ``(la, lb)`` keys, keeps label sizes in
+one array per group, relabels with a union-find gather and re-voxelizes only the joined labels.
+Groups are independent and run on a thread pool (``workers``): the k-d tree and numpy's large
+array operations release the GIL, and results are collected per group, so the output does not
+depend on the number of threads.  Memory stays near the input (which is never copied as a
+whole) plus the voxelized clouds of the groups in flight.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import List, NamedTuple, Optional, Sequence, Tuple, Union
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "DisambiguationStats",
+    "disambiguate",
+    "disambiguate_group",
+    "voxel_downsample",
+]
+
+# Packed int64 keys must stay below this bound (one bit of headroom for sign and products).
+_KEY_LIMIT = 1 << 62
+# Raw points voxelized at once; bounds the temporaries (~100 bytes per point, per thread).
+_CHUNK_POINTS = 1 << 21
+_MULTI_MATCH_MODES = ("best", "union")
+# k-d tree queries with at least this many points also use ``workers`` threads.
+_PARALLEL_QUERY_MIN = 4096
+
+
+@dataclasses.dataclass(frozen=True)
+class DisambiguationStats:
+    """Counts that the training code logs before/after disambiguation."""
+
+    num_masks: int  # all input masks
+    num_empty_masks: int  # masks without a finite point (each got its own ID)
+    num_groups: int  # distinct rendered IDs, i.e. instances *before* disambiguation
+    num_instances: int  # distinct output IDs, i.e. instances *after* disambiguation
+    num_split_groups: int  # groups that were split into more than one instance
+    num_merges: int  # label joins performed over all comparisons (masks - instances, per group)
+    num_comparisons: int  # pairwise cloud comparisons (tree nodes)
+    max_rounds: int  # depth of the deepest merge tree
+    num_leaf_voxels: int  # voxelized points of all masks (the size of the initial clouds)
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+class _Cloud(NamedTuple):
+    """A voxelized, labelled point cloud (one node of the merge tree).
+
+    ``(lab, vox)`` pairs are unique.  Points come in a deterministic order that depends on the
+    merge history (each leaf: x-major voxel order).
+    """
+
+    lab: np.ndarray  # (n,) int64 label = local index of the label's root mask
+    vox: np.ndarray  # (n,) int64 voxel key, consistent inside the group
+    xyz: np.ndarray  # (n, 3) float64 mean of the raw points of this label in this voxel
+    w: np.ndarray  # (n,) float64 number of raw points behind the representative
+    lo: np.ndarray  # (3,) float64 lower corner of a box containing every point
+    hi: np.ndarray  # (3,) float64 upper corner
+    labs: np.ndarray  # (k,) int64 the distinct labels, sorted
+
+
+class _GroupCounters:
+    def __init__(self) -> None:
+        self.empty = 0
+        self.merges = 0
+        self.comparisons = 0
+        self.rounds = 0
+        self.leaf_voxels = 0
+
+    def add(self, other: "_GroupCounters") -> None:
+        self.empty += other.empty
+        self.merges += other.merges
+        self.comparisons += other.comparisons
+        self.rounds = max(self.rounds, other.rounds)
+        self.leaf_voxels += other.leaf_voxels
+
+
+def _num_threads(workers: int) -> int:
+    if workers == -1:
+        try:
+            return len(os.sched_getaffinity(0))  # the cores this process may actually use
+        except AttributeError:  # pragma: no cover - not on Linux
+            return os.cpu_count() or 1
+    return int(workers)
+
+
+# --------------------------------------------------------------------------------------------
+# Voxelization helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _as_points(p) -> np.ndarray:
+    """Validate one mask's points as a (Q, 3) float array (float32 stays float32: no copy)."""
+    a = np.asarray(p)
+    if a.size == 0:
+        return np.empty((0, 3), dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"each mask's points must have shape (Q, 3), got {a.shape}")
+    if not np.issubdtype(a.dtype, np.floating):
+        a = a.astype(np.float64)
+    return a
+
+
+def _bounds(a: np.ndarray):
+    """Per-axis min/max as float64 (3,) arrays.  Column-wise: far faster than ``min(axis=0)``."""
+    lo = np.array([a[:, k].min() for k in range(3)], dtype=np.float64)
+    hi = np.array([a[:, k].max() for k in range(3)], dtype=np.float64)
+    return lo, hi
+
+
+def _prepare(p) -> Tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]:
+    """Validated finite points of one mask and their bounds (``None`` bounds: empty mask).
+
+    NaN and +-inf propagate into the bounds, so the (rare) filtering pass only runs when needed.
+    """
+    a = _as_points(p)
+    if a.shape[0] == 0:
+        return a, None, None
+    lo, hi = _bounds(a)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        a = a[np.isfinite(a).all(axis=1)]
+        if a.shape[0] == 0:
+            return a, None, None
+        lo, hi = _bounds(a)
+    return a, lo, hi
+
+
+def _reduce(keys: np.ndarray, xyz: np.ndarray, w: np.ndarray):
+    """Group rows by key: sorted unique keys, weighted mean of ``xyz`` (n, 3), summed weight."""
+    order = np.argsort(keys, kind="stable")  # inputs are a few sorted runs: timsort merges them
+    sk = keys[order]
+    starts = np.flatnonzero(np.concatenate(([True], sk[1:] != sk[:-1])))
+    ws = w[order]
+    wsum = np.add.reduceat(ws, starts)
+    sums = np.add.reduceat(xyz[order] * ws[:, None], starts, axis=0)
+    return sk[starts], sums / wsum[:, None], wsum
+
+
+def _dense_cells(fk, sizes, mlo, mdim):
+    """Per-mask dense cell index of every point, or ``None`` when the grids would be too sparse.
+
+    Mask ``m`` gets the cells ``off[m] .. off[m] + prod(mdim[m])`` of one dense array (its own
+    bounding grid, x-major), so ``np.bincount`` can replace a sort of the whole chunk.
+    """
+    vol = np.prod(mdim, axis=1)
+    off = np.concatenate(([0.0], np.cumsum(vol)))
+    total = float(off[-1])
+    P = fk[0].shape[0]
+    # Dense counting pays off while the grids are not much larger than the points (masks with
+    # far outliers have huge, empty boxes); the float64 keys must also stay exact.
+    if total > 4 * P + (1 << 20) or total >= 2.0**52:
+        return None
+    cell = np.empty(P, dtype=np.float64)
+    tmp = np.empty(P, dtype=np.float64)
+    s = 0
+    for m, q in enumerate(sizes.tolist()):
+        e = s + q
+        c, t = cell[s:e], tmp[s:e]
+        dz = mdim[m, 2]
+        np.subtract(fk[0][s:e], mlo[m, 0], out=c)
+        c *= mdim[m, 1] * dz
+        np.subtract(fk[1][s:e], mlo[m, 1], out=t)
+        t *= dz
+        c += t
+        c += fk[2][s:e]
+        c += off[m] - mlo[m, 2]
+        s = e
+    del tmp
+    return cell.astype(np.int64), off, int(total)
+
+
+def _leaf_voxels(
+    masks: Sequence[np.ndarray],
+    bounds: Sequence[Tuple[np.ndarray, np.ndarray]],
+    voxel_size: float,
+) -> Tuple[List[_Cloud], int]:
+    """Voxelize every mask (finite, non-empty) of one group; ``bounds``: each mask's min/max.
+
+    Returns one cloud per mask, labelled with the mask's position in ``masks``, and the size
+    ``nvox`` of the group's voxel key space (``0 <= vox < nvox``).  Keys are shared by the whole
+    group so that merged clouds can be re-voxelized per ``(label, voxel)``.  Voxel of a point:
+    ``floor(p / voxel_size)``; representative: the mean of the voxel's points (float64).
+    Each mask's voxels come in x-major order.
+    """
+    L = len(masks)
+    blo = np.array([b[0] for b in bounds])
+    bhi = np.array([b[1] for b in bounds])
+    # Voxel index ranges: floor is monotone, so the bounds' voxels are the extreme voxels.
+    mlo = np.floor(blo / voxel_size)
+    mdim = np.floor(bhi / voxel_size) - mlo + 1
+    ilo = mlo.min(axis=0)
+    dims = [int(d) for d in (mdim + mlo).max(axis=0) - ilo]  # python ints: no overflow
+    nvox = dims[0] * dims[1] * dims[2]
+    sizes = np.array([m.shape[0] for m in masks], dtype=np.int64)
+
+    # Group keys x * d1 * d2 + y * d2 + z (offset indices), exact in float64 below 2^53.
+    packed = nvox < (1 << 53) and L * nvox < _KEY_LIMIT
+    if packed:
+        # Consecutive masks in chunks of about _CHUNK_POINTS raw points bound the temporaries.
+        chunks, start, acc = [], 0, 0
+        for i, q in enumerate(sizes.tolist()):
+            acc += q
+            if acc >= _CHUNK_POINTS or i == L - 1:
+                chunks.append((start, i + 1))
+                start, acc = i + 1, 0
+    else:
+        chunks = [(0, L)]
+
+    leaves: List[_Cloud] = []
+    for s, e in chunks:
+        # (3, P) layout: every per-axis operation below then runs on contiguous memory.
+        cols = np.concatenate([m.T for m in masks[s:e]], axis=1)
+        fk = [np.floor(np.divide(cols[k], voxel_size, dtype=np.float64)) for k in range(3)]
+        dense = _dense_cells(fk, sizes[s:e], mlo[s:e], mdim[s:e]) if packed else None
+        if dense is not None:
+            # Counting path: one bincount per coordinate over the masks' dense grids.
+            cell, off, total = dense
+            del fk
+            cnt = np.bincount(cell, minlength=total)
+            occ = np.flatnonzero(cnt)
+            wsum = cnt[occ].astype(np.float64)
+            mean = np.stack(
+                [np.bincount(cell, weights=cols[k], minlength=total)[occ] for k in range(3)], axis=1
+            )
+            del cell, cnt, cols
+            # Back from (mask, local cell) to the group's voxel key.
+            m = np.searchsorted(off, occ.astype(np.float64), side="right") - 1
+            loc = occ - off[m].astype(np.int64)
+            md = mdim[s:e].astype(np.int64)[m]
+            lx, r = np.divmod(loc, md[:, 1] * md[:, 2])
+            ly, lz = np.divmod(r, md[:, 2])
+            g = (mlo[s:e].astype(np.int64) - ilo.astype(np.int64))[m]
+            vox = ((lx + g[:, 0]) * dims[1] + (ly + g[:, 1])) * dims[2] + (lz + g[:, 2])
+            lab = m + s
+            del loc, md, lx, ly, lz, r, g
+        else:
+            if packed:
+                kf = (fk[0] - ilo[0]) * float(dims[1] * dims[2])
+                kf += (fk[1] - ilo[1]) * float(dims[2])
+                kf += fk[2] - ilo[2]
+                vkey = kf.astype(np.int64)
+                del kf
+            else:
+                # Huge extent in voxels (tiny voxel_size against the scene): number the group's
+                # occupied voxels instead; there are at most as many as points, so keys fit.
+                ijk = np.stack(fk, axis=1).astype(np.int64)
+                uniq, vkey = np.unique(ijk, axis=0, return_inverse=True)
+                vkey = vkey.reshape(-1).astype(np.int64)
+                nvox = int(uniq.shape[0])
+                del ijk, uniq
+                if L * nvox >= _KEY_LIMIT:  # pragma: no cover - needs ~2^31 masks x points
+                    raise ValueError("group too large for int64 (label, voxel) keys")
+            del fk
+            # Sorting path: one argsort groups the points by (mask, voxel).
+            ckey = np.repeat(np.arange(s, e, dtype=np.int64), sizes[s:e]) * nvox + vkey
+            del vkey
+            order = np.argsort(ckey)
+            sk = ckey[order]
+            del ckey
+            starts = np.flatnonzero(np.concatenate(([True], sk[1:] != sk[:-1])))
+            wsum = np.diff(np.append(starts, sk.shape[0])).astype(np.float64)
+            mean = np.stack(
+                [np.add.reduceat(cols[k][order], starts, dtype=np.float64) for k in range(3)],
+                axis=1,
+            )
+            lab, vox = np.divmod(sk[starts], nvox)
+            del cols, order, sk
+        mean /= wsum[:, None]
+        # Rows are sorted by mask, so each mask's voxels form one contiguous run.
+        run = np.searchsorted(lab, np.arange(s, e + 1, dtype=np.int64))
+        for i in range(e - s):
+            a, b = run[i], run[i + 1]
+            # Voxel means lie inside the raw points' box: a free, conservative bounding box.
+            leaves.append(
+                _Cloud(lab[a:b], vox[a:b], mean[a:b], wsum[a:b], *bounds[s + i], lab[a : a + 1])
+            )
+    return leaves, nvox
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Down-sample a point cloud to one representative per occupied voxel.
+
+    The representative is the mean of the points inside the voxel -- the same representative
+    :func:`disambiguate` uses.  Voxels are ``floor(p / voxel_size)``; non-finite points are
+    dropped.  Returns an ``(M, 3)`` array of the input's float dtype, ordered by voxel index
+    (x-major, then y, then z), so the output is deterministic.
+    """
+    if not voxel_size > 0:
+        raise ValueError("voxel_size must be > 0")
+    a, lo, hi = _prepare(points)
+    if lo is None:
+        return np.empty((0, 3), dtype=a.dtype)
+    leaves, _ = _leaf_voxels([a], [(lo, hi)], voxel_size)
+    return leaves[0].xyz.astype(a.dtype, copy=False)
+
+
+# --------------------------------------------------------------------------------------------
+# One comparison (Alg. 1 inner loop)
+# --------------------------------------------------------------------------------------------
+
+
+def _merge(
+    A: _Cloud,
+    B: _Cloud,
+    *,
+    parent: np.ndarray,
+    lab_size: np.ndarray,
+    flag: np.ndarray,
+    nvox: int,
+    match_distance: float,
+    min_matches: float,
+    multi_match: str,
+    workers: int,
+    need_cloud: bool,
+    counters: _GroupCounters,
+) -> Optional[_Cloud]:
+    """Compare ``A`` and ``B`` (Alg. 1), update the union-find, return the merged cloud."""
+    counters.comparisons += 1
+    L = parent.shape[0]
+    lo = np.minimum(A.lo, B.lo)
+    hi = np.maximum(A.hi, B.hi)
+    edges_la = edges_lb = None
+    # Boxes further apart than the match distance cannot match: skip the k-d tree entirely
+    # (common at the bottom of the tree, where consecutive masks often show different objects).
+    apart = bool((B.lo >= A.hi + match_distance).any() or (A.lo >= B.hi + match_distance).any())
+    if not apart and match_distance > 0:
+        tree = cKDTree(A.xyz, balanced_tree=False, compact_nodes=False)
+        # Threads only pay off for big queries (starting them costs ~0.1 ms).
+        nq = B.lab.shape[0]
+        dist, j = tree.query(
+            B.xyz,
+            k=1,
+            distance_upper_bound=match_distance,
+            workers=workers if nq >= _PARALLEL_QUERY_MIN else 1,
+        )
+        del tree
+        hit = dist < match_distance  # strict, as in the paper (misses come back as inf)
+        if A.labs.shape[0] == 1 and B.labs.shape[0] == 1:
+            # Fast path (most comparisons near the leaves): one label on each side.
+            o = int(np.count_nonzero(hit))
+            la, lb = A.labs, B.labs
+            if o and (2 * o > min(lab_size[la[0]], lab_size[lb[0]]) or o > min_matches):
+                edges_la, edges_lb = la, lb
+        elif hit.any():
+            la = A.lab[j[hit]]
+            lb = B.lab[hit]
+            pair, o = np.unique(la * L + lb, return_counts=True)
+            pla, plb = np.divmod(pair, L)
+            # Label sizes in voxels of the current clouds, snapshotted before relabelling.
+            less = np.minimum(lab_size[pla], lab_size[plb])
+            ok = (2 * o > less) | (o > min_matches)
+            if ok.any():
+                pla, plb, o = pla[ok], plb[ok], o[ok]
+                if multi_match == "best":
+                    # Per lb keep the la with the largest overlap; tie -> smaller la.
+                    order = np.lexsort((pla, -o, plb))
+                    pla, plb = pla[order], plb[order]
+                    first = np.concatenate(([True], plb[1:] != plb[:-1]))
+                    edges_la, edges_lb = pla[first], plb[first]
+                else:
+                    edges_la, edges_lb = pla, plb
+
+    if edges_la is None:
+        if not need_cloud:
+            return None
+        # Nothing joined: labels stay distinct, (label, voxel) pairs stay unique.
+        return _Cloud(
+            np.concatenate((A.lab, B.lab)),
+            np.concatenate((A.vox, B.vox)),
+            np.concatenate((A.xyz, B.xyz)),
+            np.concatenate((A.w, B.w)),
+            lo,
+            hi,
+            np.concatenate((A.labs, B.labs)),
+        )
+
+    # Union-find update.  Labels in a cloud are always roots, and every A label is smaller than
+    # every B label (A holds earlier masks), so the root of a joined set is its smallest label:
+    # for "best" that is the la itself (each lb has one edge, so components are stars on la).
+    if multi_match == "best":
+        parent[edges_lb] = edges_la
+        nodes = np.concatenate((edges_la, edges_lb))
+        counters.merges += int(edges_lb.shape[0])
+    else:
+        nodes, inv = np.unique(np.concatenate((edges_la, edges_lb)), return_inverse=True)
+        k, ne = nodes.shape[0], edges_la.shape[0]
+        inv = inv.reshape(-1)
+        graph = coo_matrix((np.ones(ne, dtype=np.int8), (inv[:ne], inv[ne:])), shape=(k, k))
+        ncomp, comp = connected_components(graph, directed=False)
+        comp_root = np.full(ncomp, np.iinfo(np.int64).max, dtype=np.int64)
+        np.minimum.at(comp_root, comp, nodes)
+        parent[nodes] = comp_root[comp]
+        counters.merges += int(k - ncomp)
+    if not need_cloud:
+        return None
+
+    labs = np.concatenate((A.labs, B.labs))
+    labs = labs[parent[labs] == labs]  # the surviving roots, still sorted
+    if A.labs.shape[0] == 1 and B.labs.shape[0] == 1:
+        # Everything joined into one label: re-voxelize the whole merged cloud by voxel.
+        uk, mean, wsum = _reduce(
+            np.concatenate((A.vox, B.vox)),
+            np.concatenate((A.xyz, B.xyz)),
+            np.concatenate((A.w, B.w)),
+        )
+        lab_size[labs[0]] = uk.shape[0]
+        return _Cloud(np.full(uk.shape[0], labs[0], dtype=np.int64), uk, mean, wsum, lo, hi, labs)
+
+    # Only the points of joined labels can collide in (label, voxel); re-voxelize just those.
+    flag[nodes] = True
+    selA = flag[A.lab]
+    selB = flag[B.lab]
+    flag[nodes] = False
+    lab_j = parent[np.concatenate((A.lab[selA], B.lab[selB]))]
+    vox_j = np.concatenate((A.vox[selA], B.vox[selB]))
+    uk, mean, wsum = _reduce(
+        lab_j * nvox + vox_j,
+        np.concatenate((A.xyz[selA], B.xyz[selB])),
+        np.concatenate((A.w[selA], B.w[selB])),
+    )
+    lab_r, vox_r = np.divmod(uk, nvox)
+    ur, cr = np.unique(lab_r, return_counts=True)
+    lab_size[ur] = cr  # sizes of the surviving labels after re-voxelization
+    keepA, keepB = ~selA, ~selB
+    return _Cloud(
+        np.concatenate((A.lab[keepA], B.lab[keepB], lab_r)),
+        np.concatenate((A.vox[keepA], B.vox[keepB], vox_r)),
+        np.concatenate((A.xyz[keepA], B.xyz[keepB], mean)),
+        np.concatenate((A.w[keepA], B.w[keepB], wsum)),
+        lo,
+        hi,
+        labs,
+    )
+
+
+def _group_roots(
+    prepared: List[Tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]],
+    voxel_size: float,
+    match_distance: float,
+    min_matches: float,
+    multi_match: str,
+    workers: int,
+    counters: _GroupCounters,
+) -> np.ndarray:
+    """Root mask (local index) of every mask of one group; empty masks are their own root.
+
+    ``prepared``: ``_prepare`` output per mask, in frame order.
+    """
+    L = len(prepared)
+    parent = np.arange(L, dtype=np.int64)
+    nonempty = [i for i, (_, lo, _) in enumerate(prepared) if lo is not None]
+    if not nonempty:
+        return parent
+    # Leaves are labelled with their position among the non-empty masks (frame order preserved).
+    leaves, nvox = _leaf_voxels(
+        [prepared[i][0] for i in nonempty], [prepared[i][1:] for i in nonempty], voxel_size
+    )
+    n = len(leaves)
+    counters.leaf_voxels += sum(c.lab.shape[0] for c in leaves)
+    if n == 1:
+        return parent
+    sub_parent = np.arange(n, dtype=np.int64)
+    lab_size = np.array([c.lab.shape[0] for c in leaves], dtype=np.int64)
+    flag = np.zeros(n, dtype=bool)
+
+    clouds: List[_Cloud] = leaves
+    rounds = 0
+    while len(clouds) > 1:
+        last_round = len(clouds) == 2
+        nxt: List[_Cloud] = []
+        for i in range(0, len(clouds) - 1, 2):
+            nxt.append(
+                _merge(
+                    clouds[i],
+                    clouds[i + 1],
+                    parent=sub_parent,
+                    lab_size=lab_size,
+                    flag=flag,
+                    nvox=nvox,
+                    match_distance=match_distance,
+                    min_matches=min_matches,
+                    multi_match=multi_match,
+                    workers=workers,
+                    need_cloud=not last_round,  # the root's cloud is never used
+                    counters=counters,
+                )
+            )
+        if len(clouds) % 2:
+            nxt.append(clouds[-1])
+        clouds = nxt
+        rounds += 1
+    counters.rounds = max(counters.rounds, rounds)
+
+    # Resolve the union-find forest by pointer jumping (depth <= number of rounds).
+    while True:
+        nxt_parent = sub_parent[sub_parent]
+        if np.array_equal(nxt_parent, sub_parent):
+            break
+        sub_parent = nxt_parent
+    idx = np.asarray(nonempty, dtype=np.int64)
+    parent[idx] = idx[sub_parent]
+    return parent
+
+
+def _check_params(voxel_size, match_distance, min_matches, multi_match, workers) -> None:
+    if not (workers == -1 or (isinstance(workers, (int, np.integer)) and workers >= 1)):
+        raise ValueError("workers must be -1 (all cores) or >= 1")
+    if not voxel_size > 0:
+        raise ValueError("voxel_size must be > 0")
+    if not match_distance >= 0:
+        raise ValueError("match_distance must be >= 0")
+    if not min_matches >= 0:
+        raise ValueError("min_matches must be >= 0")
+    if multi_match not in _MULTI_MATCH_MODES:
+        raise ValueError(f"multi_match must be one of {_MULTI_MATCH_MODES}, got {multi_match!r}")
+
+
+def _first_appearance_ids(roots: np.ndarray) -> np.ndarray:
+    """Relabel arbitrary ints to 1..K in order of first appearance."""
+    if roots.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    _, first, inv = np.unique(roots, return_index=True, return_inverse=True)
+    rank = np.empty(first.shape[0], dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(first.shape[0], dtype=np.int64)
+    return rank[inv.reshape(-1)] + 1
+
+
+def disambiguate_group(
+    points: Sequence[np.ndarray],
+    voxel_size: float = 0.05,
+    match_distance: float = 0.075,
+    min_matches: float = 50,
+    *,
+    multi_match: str = "best",
+    workers: int = -1,
+) -> np.ndarray:
+    """Disambiguate the masks of ONE group ``G_u`` (all masks given belong to it).
+
+    Args:
+        points: one ``(Q_l, 3)`` array per mask, in frame order.
+        voxel_size, match_distance, min_matches, multi_match, workers: see :func:`disambiguate`.
+
+    Returns:
+        ``(L,)`` int64 object index per mask, ``0..K-1`` in order of first appearance.
+    """
+    _check_params(voxel_size, match_distance, min_matches, multi_match, workers)
+    prepared = [_prepare(p) for p in points]
+    counters = _GroupCounters()
+    roots = _group_roots(
+        prepared, voxel_size, match_distance, min_matches, multi_match, workers, counters
+    )
+    return _first_appearance_ids(roots) - 1
+
+
+def disambiguate(
+    points: Sequence[np.ndarray],
+    group_ids: Union[Sequence[int], np.ndarray],
+    voxel_size: float = 0.05,
+    match_distance: float = 0.075,
+    min_matches: float = 50,
+    *,
+    multi_match: str = "best",
+    workers: int = -1,
+    return_stats: bool = False,
+):
+    """Give every 2D mask a globally unique instance ID (Cues3D Alg. 1, per rendered-ID group).
+
+    Args:
+        points: ``L`` arrays of shape ``(Q_l, 3)`` (float32 or float64), the back-projected 3D
+            points of each 2D mask, in frame order (the order defines the merge tree).  Empty
+            arrays are allowed; non-finite points are ignored.
+        group_ids: ``(L,)`` ints, the rendered instance ID ``u`` of each mask.  Masks with the same
+            value are disambiguated together; different values never share an output ID.
+        voxel_size: voxel edge used to down-sample every cloud (paper: 0.05 m).
+        match_distance: ``tau_d``; a point pair matches when its distance is strictly below it
+            (paper: 0.075 m).  Same unit as ``points``.
+        min_matches: ``tau_n``; labels also join when strictly more points than this match
+            (paper: 50).  Counted in voxel representatives.
+        multi_match: ``"best"`` (paper; default) joins a B label to its single best qualifying A
+            label; ``"union"`` joins it to all of them (see the module docstring).
+        workers: threads (``-1``: all cores available to the process; ``1``: run serially).
+            Groups run in parallel and large k-d tree queries are split; the result does not
+            depend on it.
+        return_stats: also return a :class:`DisambiguationStats`.
+
+    Returns:
+        ``(L,)`` int64 IDs ``>= 1``; masks judged to be one object share exactly one value.  IDs are
+        ``1..K`` numbered in order of first appearance in the input, so the output is
+        deterministic.  With ``return_stats=True``: ``(ids, stats)``.
+    """
+    _check_params(voxel_size, match_distance, min_matches, multi_match, workers)
+    gid = np.asarray(group_ids).reshape(-1)
+    L = len(points)
+    if gid.shape[0] != L:
+        raise ValueError(f"got {L} point arrays but {gid.shape[0]} group ids")
+
+    roots = np.arange(L, dtype=np.int64)
+    members_per_group: List[np.ndarray] = []
+    if L:
+        _, inv = np.unique(gid, return_inverse=True)
+        inv = inv.reshape(-1)
+        order = np.argsort(inv, kind="stable")  # stable: keeps frame order inside a group
+        members_per_group = np.split(order, np.flatnonzero(np.diff(inv[order])) + 1)
+
+    def run_group(members: np.ndarray):
+        counters = _GroupCounters()
+        prepared = [_prepare(points[i]) for i in members]
+        counters.empty = sum(1 for _, lo, _ in prepared if lo is None)
+        local = _group_roots(
+            prepared, voxel_size, match_distance, min_matches, multi_match, workers, counters
+        )
+        return local, counters
+
+    n_threads = _num_threads(workers)
+    if n_threads > 1 and len(members_per_group) > 1:
+        # Groups are independent: run them on a thread pool (the k-d tree and numpy's large
+        # array operations release the GIL).  Results are collected per group, so the output
+        # does not depend on scheduling.  Big groups (by points) first, for load balance.
+        load = [sum(len(points[i]) for i in m) for m in members_per_group]
+        work = sorted(range(len(members_per_group)), key=lambda g: -load[g])
+        with ThreadPoolExecutor(max_workers=n_threads) as pool:
+            futures = {g: pool.submit(run_group, members_per_group[g]) for g in work}
+            results = [futures[g].result() for g in range(len(members_per_group))]
+    else:
+        results = [run_group(m) for m in members_per_group]
+
+    total = _GroupCounters()
+    num_split = 0
+    for members, (local, c) in zip(members_per_group, results):
+        roots[members] = members[local]
+        num_split += int(np.unique(local).shape[0] > 1)
+        total.add(c)
+    ids = _first_appearance_ids(roots)
+    if not return_stats:
+        return ids
+    stats = DisambiguationStats(
+        num_masks=L,
+        num_empty_masks=total.empty,
+        num_groups=len(members_per_group),
+        num_instances=int(ids.max()) if L else 0,
+        num_split_groups=num_split,
+        num_merges=total.merges,
+        num_comparisons=total.comparisons,
+        max_rounds=total.rounds,
+        num_leaf_voxels=total.leaf_voxels,
+    )
+    return ids, stats

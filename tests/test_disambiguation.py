@@ -1,0 +1,334 @@
+"""Tests for the 3D instance identity disambiguation (Cues3D Alg. 1)."""
+
+import numpy as np
+import pytest
+
+from cues3d_ns.disambiguation import (
+    DisambiguationStats,
+    disambiguate,
+    disambiguate_group,
+    voxel_downsample,
+)
+
+V, TAU_D, TAU_N = 0.05, 0.075, 50  # the paper's settings (metres)
+
+
+# ------------------------------------------------------------------------------------------
+# Synthetic masks
+# ------------------------------------------------------------------------------------------
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+def sphere_view(rng, centre, radius, view_dir, n=1500, noise=0.005):
+    """Visible cap of a sphere seen from ``view_dir`` (a partial-view mask point cloud)."""
+    u = rng.normal(size=(4 * n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u = u[u @ _unit(view_dir) > 0.2][:n]
+    return np.asarray(centre) + radius * u + noise * rng.normal(size=u.shape)
+
+
+def wall_view(rng, x0, x1, density=2500, noise=0.004):
+    """A window [x0, x1] x [0, 1] of a long flat wall (z = 0): a large object seen partially."""
+    n = int(density * (x1 - x0))
+    p = np.c_[rng.uniform(x0, x1, n), rng.uniform(0, 1, n), noise * rng.normal(size=n)]
+    return p
+
+
+def three_objects_scene(rng, views=4):
+    """3 look-alike spheres 2 m apart, ``views`` partial views each, interleaved in frame order."""
+    centres = [(0, 0, 0), (2, 0, 0), (0, 2, 0)]
+    pts, truth = [], []
+    for v in range(views):
+        for o, c in enumerate(centres):
+            d = _unit([1, 0.3 * np.sin(v + o), 0.3 * np.cos(2 * v + o)])
+            pts.append(sphere_view(rng, c, 0.3, d))
+            truth.append(o)
+    return pts, np.array(truth)
+
+
+def same_partition(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    pairs = set(zip(a.tolist(), b.tolist()))
+    return len(pairs) == len(set(a.tolist())) == len(set(b.tolist()))
+
+
+# ------------------------------------------------------------------------------------------
+# Behaviour
+# ------------------------------------------------------------------------------------------
+
+
+def test_separated_objects_sharing_an_id_are_split():
+    rng = np.random.default_rng(0)
+    a1, a2 = sphere_view(rng, (0, 0, 0), 0.3, (1, 0, 0)), sphere_view(rng, (0, 0, 0), 0.3, (1, 0.2, 0))
+    b1, b2 = sphere_view(rng, (2.5, 0, 0), 0.3, (1, 0, 0)), sphere_view(rng, (2.5, 0, 0), 0.3, (1, 0, 0.2))
+    ids = disambiguate([a1, b1, a2, b2], [7, 7, 7, 7], V, TAU_D, TAU_N)
+    assert ids.tolist() == [1, 2, 1, 2]
+
+
+def test_large_object_with_small_relative_overlap_joins_via_min_matches():
+    rng = np.random.default_rng(1)
+    left, right = wall_view(rng, 0.0, 2.2), wall_view(rng, 1.7, 4.0)
+    # Overlap ~0.5 m of a 1 m high wall: ~250 matched voxels, far below half of either view
+    # (~900 voxels each) but far above tau_n = 50.
+    ids = disambiguate([left, right], [1, 1], V, TAU_D, TAU_N)
+    assert ids.tolist() == [1, 1]
+    # Without the tau_n rule the half-overlap rule alone keeps them apart.
+    ids = disambiguate([left, right], [1, 1], V, TAU_D, min_matches=10**6)
+    assert ids.tolist() == [1, 2]
+
+
+def test_three_objects_four_views_each():
+    pts, truth = three_objects_scene(np.random.default_rng(2), views=4)
+    ids = disambiguate(pts, np.zeros(len(pts), dtype=int), V, TAU_D, TAU_N)
+    assert len(set(ids.tolist())) == 3
+    assert same_partition(ids, truth)
+    assert ids.tolist() == (truth + 1).tolist()  # numbered in order of first appearance
+
+
+@pytest.mark.parametrize("n_views", [1, 3, 5])
+def test_odd_number_of_masks(n_views):
+    rng = np.random.default_rng(3)
+    pts, truth = three_objects_scene(rng, views=n_views)  # 3, 9, 15 masks: odd counts
+    ids = disambiguate(pts, np.ones(len(pts), dtype=int), V, TAU_D, TAU_N)
+    assert same_partition(ids, truth)
+    # 7 masks of one object: 3 rounds with pass-throughs.
+    one = [sphere_view(rng, (0, 0, 0), 0.3, (1, 0.1 * i, 0)) for i in range(7)]
+    assert disambiguate(one, [0] * 7).tolist() == [1] * 7
+
+
+def test_empty_and_tiny_masks():
+    rng = np.random.default_rng(4)
+    a = sphere_view(rng, (0, 0, 0), 0.3, (1, 0, 0))
+    b = sphere_view(rng, (0, 0, 0), 0.3, (1, 0.2, 0))
+    tiny_inside = a[:1] + 0.001  # one point on the object: 1 > 1/2 matched -> joins
+    tiny_far = np.array([[10.0, 10.0, 10.0]])
+    empty = np.zeros((0, 3))
+    nan_only = np.array([[np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0]])
+    pts = [empty, a, tiny_far, tiny_inside, empty, b, nan_only, np.zeros((0,))]
+    ids, stats = disambiguate(pts, [0] * len(pts), V, TAU_D, TAU_N, return_stats=True)
+    assert ids[1] == ids[3] == ids[5]
+    others = [ids[0], ids[2], ids[4], ids[6], ids[7]]
+    assert len(set(others)) == 5 and ids[1] not in others  # every empty/far mask: its own ID
+    assert stats.num_empty_masks == 4
+    # A group made only of empty masks, and a single tiny mask.
+    assert disambiguate([empty, empty], [3, 3]).tolist() == [1, 2]
+    assert disambiguate([tiny_far], [3]).tolist() == [1]
+    assert disambiguate([], []).tolist() == []
+
+
+def test_groups_are_independent():
+    rng = np.random.default_rng(5)
+    a = sphere_view(rng, (0, 0, 0), 0.3, (1, 0, 0))
+    b = sphere_view(rng, (0, 0, 0), 0.3, (1, 0.1, 0))
+    ids = disambiguate([a, b, a.copy(), b.copy()], [1, 1, 2, 2])
+    assert ids.tolist() == [1, 1, 2, 2]
+    ids = disambiguate([a, a.copy(), a.copy()], [5, 9, 5])
+    assert ids.tolist() == [1, 2, 1]
+
+
+def test_ids_globally_unique_positive_and_numbered_by_first_appearance():
+    rng = np.random.default_rng(6)
+    pts, truth = three_objects_scene(rng, views=3)
+    groups = np.array([10, 20, 10, 20, 10, 20, 10, 20, 10])  # splits objects across two IDs
+    ids = disambiguate(pts, groups)
+    assert ids.dtype == np.int64 and ids.min() >= 1
+    k = int(ids.max())
+    assert set(ids.tolist()) == set(range(1, k + 1))
+    first = [ids.tolist().index(i) for i in range(1, k + 1)]
+    assert first == sorted(first)
+    # No ID spans two groups; inside a group, the true objects are recovered.
+    for i in range(1, k + 1):
+        assert len(set(groups[ids == i].tolist())) == 1
+    assert same_partition(ids, truth * 100 + groups)
+
+
+def _mixed_scene():
+    rng = np.random.default_rng(7)
+    pts, truth = three_objects_scene(rng, views=4)
+    pts = pts + [wall_view(rng, 0.0, 2.2) + [5, 5, 0], wall_view(rng, 1.7, 4.0) + [5, 5, 0]]
+    pts = pts + [sphere_view(rng, (0.05, 0, 0), 0.3, (1, 0, 0))]  # a 5th view of object 0
+    return pts, np.zeros(len(pts), dtype=int)
+
+
+@pytest.mark.parametrize("s", [0.37, 2.0, 10.0])
+def test_thresholds_are_in_input_units(s):
+    pts, groups = _mixed_scene()
+    ref = disambiguate(pts, groups, V, TAU_D, TAU_N)
+    scaled = disambiguate([p * s for p in pts], groups, V * s, TAU_D * s, TAU_N)
+    assert scaled.tolist() == ref.tolist()
+    assert len(set(ref.tolist())) == 4  # 3 spheres + the wall
+
+
+def test_frame_order_does_not_matter_on_a_clean_case():
+    pts, truth = three_objects_scene(np.random.default_rng(8), views=4)
+    rng = np.random.default_rng(9)
+    for _ in range(5):
+        perm = rng.permutation(len(pts))
+        ids = disambiguate([pts[i] for i in perm], np.zeros(len(pts), dtype=int))
+        assert same_partition(ids, truth[perm])
+
+
+def test_deterministic_and_float32():
+    pts, groups = _mixed_scene()
+    pts32 = [p.astype(np.float32) for p in pts]
+    a = disambiguate(pts32, groups)
+    b = disambiguate(pts32, groups)
+    assert a.tolist() == b.tolist()
+    # float32 values are exact in float64: the same decisions.
+    c = disambiguate([p.astype(np.float64) for p in pts32], groups)
+    assert a.tolist() == c.tolist()
+    assert disambiguate(pts32, groups, workers=1).tolist() == a.tolist()
+
+
+def test_strict_half_overlap_rule():
+    # Points at voxel centres: one representative per point, distances exact.
+    c = lambda *ijk: (np.array(ijk, dtype=np.float64) + 0.5) * V  # noqa: E731
+    A = np.stack([c(0, 0, 0), c(40, 0, 0)])  # label size 2
+    B_half = np.stack([c(0, 0, 0), c(80, 0, 0)])  # 1 match of min(2, 2): 1 > 1 is false
+    B_more = np.stack([c(0, 0, 0)])  # 1 match of min(2, 1): 1 > 0.5
+    assert disambiguate([A, B_half], [0, 0]).tolist() == [1, 2]  # SAM3D's >= would join
+    assert disambiguate([A, B_more], [0, 0]).tolist() == [1, 1]
+
+
+def test_strict_min_matches_rule():
+    c = lambda i, j: (np.array([i, j, 0], dtype=np.float64) + 0.5) * V  # noqa: E731
+    A = np.stack([c(i, j) for i in range(30) for j in range(30)])  # 900 voxels
+    B = np.stack([c(i, 0) for i in range(10)] + [c(100 + i, j) for i in range(30) for j in range(33)])
+    # Exactly 10 matched points (< half of min(900, 1000)): joins iff 10 > min_matches.
+    assert disambiguate([A, B], [0, 0], min_matches=10).tolist() == [1, 2]
+    assert disambiguate([A, B], [0, 0], min_matches=9).tolist() == [1, 1]
+
+
+def test_strict_match_distance():
+    # Binary fractions make every coordinate and difference exact: B sits exactly one voxel
+    # (= match_distance) above A, which must not match (strict "<"), while a hair more does.
+    v = 0.0625
+    A = np.array([[(i + 0.5) * v, 0.5 * v, 0.5 * v] for i in range(8)])
+    B = A + [0.0, 0.0, v]
+    assert disambiguate([A, B], [0, 0], voxel_size=v, match_distance=v).tolist() == [1, 2]
+    assert disambiguate([A, B], [0, 0], voxel_size=v, match_distance=v * 1.001).tolist() == [1, 1]
+
+
+def test_multi_match_best_vs_union():
+    # Round 0 merges (m0, m1) -- two disjoint parts of a bar stay two labels -- and (m2, m3);
+    # round 1: m2 (the whole bar) qualifies for both parts.
+    rng = np.random.default_rng(10)
+
+    def bar(x0, x1):
+        n = int(4000 * (x1 - x0))
+        return np.c_[rng.uniform(x0, x1, n), rng.uniform(0, 0.2, n), 0.003 * rng.normal(size=n)]
+
+    m0, m1, m2 = bar(0.0, 1.2), bar(1.4, 2.0), bar(0.0, 2.0)
+    m3 = sphere_view(rng, (5, 5, 5), 0.3, (1, 0, 0))
+    best = disambiguate([m0, m1, m2, m3], [0] * 4)
+    union = disambiguate([m0, m1, m2, m3], [0] * 4, multi_match="union")
+    assert best.tolist() == [1, 2, 1, 3]  # the larger overlap (m0) wins
+    assert union.tolist() == [1, 1, 1, 2]
+
+
+def test_stats_and_group_function():
+    pts, truth = three_objects_scene(np.random.default_rng(11), views=4)
+    groups = np.zeros(len(pts), dtype=int)
+    ids, stats = disambiguate(pts, groups, return_stats=True)
+    assert isinstance(stats, DisambiguationStats)
+    assert stats.num_masks == 12 and stats.num_groups == 1 and stats.num_instances == 3
+    assert stats.num_split_groups == 1 and stats.num_merges == 12 - 3
+    assert stats.num_comparisons == 11 and stats.max_rounds == 4 and stats.num_leaf_voxels > 0
+    assert stats.as_dict()["num_instances"] == 3
+    local = disambiguate_group(pts)
+    assert local.tolist() == (ids - 1).tolist()
+
+
+def test_input_validation():
+    p = np.zeros((3, 3))
+    with pytest.raises(ValueError):
+        disambiguate([p, p], [0])
+    with pytest.raises(ValueError):
+        disambiguate([np.zeros((3, 2))], [0])
+    with pytest.raises(ValueError):
+        disambiguate([p], [0], voxel_size=0)
+    with pytest.raises(ValueError):
+        disambiguate([p], [0], multi_match="first")
+
+
+def test_workers_do_not_change_the_result():
+    pts, truth = three_objects_scene(np.random.default_rng(14), views=4)
+    groups = np.arange(len(pts)) % 3  # several groups, so the thread pool is used
+    a = disambiguate(pts, groups, workers=1)
+    assert disambiguate(pts, groups, workers=2).tolist() == a.tolist()
+    assert disambiguate(pts, groups, workers=-1).tolist() == a.tolist()
+    with pytest.raises(ValueError):
+        disambiguate(pts, groups, workers=0)
+
+
+def test_outliers_take_the_sorting_path_with_the_same_result():
+    # A far outlier makes a mask's bounding grid mostly empty, so voxelization falls back from
+    # dense counting to sorting; the decisions must not change (the outlier is its own voxel).
+    pts, truth = three_objects_scene(np.random.default_rng(15), views=4)
+    groups = np.zeros(len(pts), dtype=int)
+    clean = disambiguate(pts, groups)
+    with_outlier = [np.vstack([p, [[40.0, -30.0, 25.0 + i]]]) for i, p in enumerate(pts)]
+    assert disambiguate(with_outlier, groups).tolist() == clean.tolist()
+
+
+def test_matches_the_straightforward_reference():
+    """Same IDs as the loop-and-dict implementation of Alg. 1 in benchmarks/ on a small scene."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "disambiguation.py"
+    spec = importlib.util.spec_from_file_location("_bench_disambiguation", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    pts, gids, tids = bench.make_scene(
+        views=12, point_scale=0.01, groups=12, multi_groups=6, seen_once=6, seed=3
+    )
+    ours = disambiguate(pts, gids)
+    ref = bench.reference_disambiguate(pts, gids)
+    assert ours.tolist() == ref.tolist()
+    assert len(set(ours.tolist())) > len(set(gids.tolist()))  # something was split
+
+
+def test_huge_extent_falls_back_to_compact_voxel_keys():
+    # 1e9 voxels per axis: packed keys would overflow int64, the compact path must take over.
+    rng = np.random.default_rng(12)
+    s = 1e6
+    a1 = sphere_view(rng, (0, 0, 0), 0.3, (1, 0, 0))
+    a2 = sphere_view(rng, (0, 0, 0), 0.3, (1, 0.2, 0))
+    far = sphere_view(rng, (s, s, s), 0.3, (1, 0, 0))
+    far2 = sphere_view(rng, (s, s, s), 0.3, (1, 0, 0.2))
+    ids = disambiguate([a1, far, a2, far2], [0] * 4, voxel_size=1e-3, match_distance=2e-2, min_matches=5)
+    assert ids.tolist() == [1, 2, 1, 2]
+
+
+# ------------------------------------------------------------------------------------------
+# voxel_downsample
+# ------------------------------------------------------------------------------------------
+
+
+def test_voxel_downsample_means_and_dtype():
+    p = np.array([[0.01, 0.01, 0.01], [0.03, 0.03, 0.03], [0.26, 0.01, 0.01], [np.nan, 0, 0]])
+    out = voxel_downsample(p, 0.05)
+    assert out.shape == (2, 3) and out.dtype == np.float64
+    np.testing.assert_allclose(out, [[0.02, 0.02, 0.02], [0.26, 0.01, 0.01]])
+    out32 = voxel_downsample(p.astype(np.float32), 0.05)
+    assert out32.dtype == np.float32 and out32.shape == (2, 3)
+    assert voxel_downsample(np.zeros((0, 3), dtype=np.float32), 0.05).shape == (0, 3)
+
+
+@pytest.mark.parametrize("outlier", [False, True])  # dense counting / sorting path
+def test_voxel_downsample_matches_naive(outlier):
+    rng = np.random.default_rng(13)
+    q = rng.uniform(-1, 1, size=(5000, 3))
+    if outlier:
+        q = np.vstack([q, [[100.0, 100.0, 100.0]]])
+    d = voxel_downsample(q, 0.1)
+    keys, inv = np.unique(np.floor(q / 0.1), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    naive = np.stack([np.bincount(inv, weights=q[:, k]) for k in range(3)], axis=1)
+    naive /= np.bincount(inv)[:, None]
+    np.testing.assert_allclose(d, naive, rtol=0, atol=1e-12)  # same (x-major) order
