@@ -4,6 +4,10 @@
     cues3d demo [--output DIR]           synth + train cues3d-tiny + print what was measured
     cues3d disambiguate --load-config RUN/config.yml
                                          re-run phase 2 on a trained checkpoint, write M̃ and a summary
+    cues3d vote --load-config RUN/config.yml      multi-view semantic voting from 2D semantic maps
+    cues3d render-labels --load-config RUN/config.yml --split test --output DIR
+    cues3d export --load-config RUN/config.yml --output OUT.ply [--points SCAN.ply] [--format scannet]
+    cues3d eval --load-config RUN/config.yml --gt SCENE/gt
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Union
+from typing import List, Literal, Optional, Union
 
 import tyro
 from typing_extensions import Annotated
@@ -103,9 +107,6 @@ class Demo:
         summary = run_dir / "phase2_summary.json"
         if summary.exists():
             report["phase2"] = json.loads(summary.read_text())
-        grouping = run_dir / "grouping_scores.json"
-        if grouping.exists():
-            report["grouping"] = json.loads(grouping.read_text())
         (run_dir / "demo_report.json").write_text(json.dumps(report, indent=2))
         CONSOLE.rule("Cues3D demo")
         CONSOLE.print_json(json.dumps(report))
@@ -143,10 +144,169 @@ class Disambiguate:
         CONSOLE.print_json(json.dumps(stats))
 
 
+@dataclass
+class Vote:
+    """Multi-view semantic voting (paper Sec. 3.5): one class per instance from 2D open-vocabulary semantic maps."""
+
+    load_config: Path
+    """The run's config.yml."""
+    semantics: Optional[Path] = None
+    """Folder of per-image class maps <image stem>.png (default: the scene's semantic_file_path / semantics/)."""
+    classes: Optional[Path] = None
+    """Class list, one name per line, line 0 'unlabeled' (default: the scene's classes.txt)."""
+    stuff: Optional[List[str]] = None
+    """Class names treated as stuff (default: wall floor ceiling, the ScanNet convention)."""
+
+    def main(self) -> None:
+        import torch
+
+        from cues3d_ns.inference import load_pipeline, run_dir_of, save_vote_result, vote_semantics
+
+        _, pipeline, step = load_pipeline(self.load_config, test_mode="inference")
+        result = vote_semantics(pipeline, self.semantics, self.classes, self.stuff)
+        if result is None:
+            raise SystemExit("cues3d vote: no semantic maps / classes.txt found (pass --semantics and --classes)")
+        run_dir = run_dir_of(self.load_config)
+        save_vote_result(run_dir, result)
+        # Put the votes into the latest checkpoint too, so ns-viewer / ns-render show semantic_rgb / panoptic_rgb.
+        ckpts = sorted((run_dir / "nerfstudio_models").glob("step-*.ckpt"))
+        state = torch.load(ckpts[-1], map_location="cpu")
+        for key, value in pipeline.model.semantics.state_dict().items():
+            state["pipeline"][f"_model.semantics.{key}"] = value.cpu()
+        torch.save(state, ckpts[-1])
+        labelled = int((result["instance_class"][1:] > 0).sum())
+        CONSOLE.print(f"Labelled {labelled} instances; wrote {run_dir / 'instance_classes.json'} and updated {ckpts[-1].name}")
+
+
+@dataclass
+class RenderLabels:
+    """Per-frame label maps of a split: DIR/instance/<stem>.png (uint16 global ID), DIR/semantic/<stem>.png, previews."""
+
+    load_config: Path
+    """The run's config.yml."""
+    output: Path
+    """Output folder."""
+    split: Literal["train", "test"] = "test"
+    """train = the training frames; test = nerfstudio's held-out eval split (the paper's 20 %)."""
+    min_accumulation: float = 0.5
+    """Pixels with less rendered opacity get ID 0 (nothing there)."""
+
+    def main(self) -> None:
+        import cv2
+        import numpy as np
+
+        from cues3d_ns.inference import load_pipeline, render_frames
+        from cues3d_ns.palette import colorize_ids
+
+        _, pipeline, _ = load_pipeline(self.load_config, test_mode="test")
+        sem_state = pipeline.model.semantics
+        classes = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else None
+        colors = (sem_state.class_colors.cpu().numpy() * 255).astype(np.uint8) if classes is not None else None
+        for sub in ("instance", "instance_color") + (("semantic", "semantic_color") if classes is not None else ()):
+            (self.output / sub).mkdir(parents=True, exist_ok=True)
+        count = 0
+        for fr in render_frames(pipeline, self.split, self.min_accumulation):
+            cv2.imwrite(str(self.output / "instance" / f"{fr.stem}.png"), fr.instance.astype(np.uint16))
+            preview = colorize_ids(fr.instance, pipeline.model.config.num_instances)
+            cv2.imwrite(str(self.output / "instance_color" / f"{fr.stem}.png"), preview[..., ::-1])
+            if classes is not None:
+                sem = classes[fr.instance]
+                cv2.imwrite(str(self.output / "semantic" / f"{fr.stem}.png"), sem.astype(np.uint16))
+                cv2.imwrite(str(self.output / "semantic_color" / f"{fr.stem}.png"), colors[sem][..., ::-1])
+            count += 1
+        CONSOLE.print(f"Wrote {count} {self.split} frames to {self.output}")
+
+
+@dataclass
+class Export:
+    """Labelled 3D points: the scene's fused surface (default) or a given cloud/mesh (--points), as PLY/NPZ or ScanNet format."""
+
+    load_config: Path
+    """The run's config.yml."""
+    output: Path
+    """OUT.ply or OUT.npz; with --format scannet, a folder for the benchmark layout."""
+    points: Optional[Path] = None
+    """Label these points (e.g. ScanNet *_vh_clean_2.ply) by projecting the training views' rendered labels with a depth test."""
+    format: Literal["points", "scannet"] = "points"
+    """points: one PLY/NPZ; scannet: <scene>.txt + pred_mask/ files of the ScanNet instance benchmark."""
+    voxel_size: float = 0.02
+    """Voxel size (metres) of the fused surface points."""
+    depth_tolerance: float = 0.05
+    """Visibility test for --points: a point takes a view's label only within this distance (metres) of its rendered depth."""
+    scene_name: Optional[str] = None
+    """Scene name for the ScanNet layout (default: the scene folder's name)."""
+
+    def main(self) -> None:
+        export_points(self)
+
+
+@dataclass
+class Eval:
+    """The paper's metrics: 2D PQ^scene, mIoU, mAcc on the test split; 3D AP/AP50/AP25 on a labelled point cloud; ARI/NMI."""
+
+    load_config: Path
+    """The run's config.yml."""
+    gt: Path
+    """GT folder: instance/<stem>.png, semantic/<stem>.png, classes.json (+ points.ply, points_labels.txt for 3D)."""
+    points: Optional[Path] = None
+    """Point cloud for 3D evaluation (default: GT/points.ply)."""
+    gt_labels: Optional[Path] = None
+    """Per-vertex GT in the ScanNet encoding class*1000+instance (default: GT/points_labels.txt)."""
+    output: Optional[Path] = None
+    """JSON file for the results (default: RUN/eval.json)."""
+    per_class: bool = False
+    """Also report per-class 3D AP (semantic instance segmentation)."""
+    depth_tolerance: float = 0.05
+    """Visibility test (metres) when projecting labels onto the points."""
+
+    def main(self) -> None:
+        from cues3d_ns.evaluation import evaluate_run
+
+        evaluate_run(self)
+
+
+def export_points(cmd: Export) -> None:
+    import numpy as np
+
+    from cues3d_ns import export as ex
+    from cues3d_ns.inference import (dataparser_frame, fused_surface_points, instance_scores, load_pipeline,
+                                     project_labels, to_input_frame, to_model_frame)
+
+    _, pipeline, _ = load_pipeline(cmd.load_config, test_mode="inference")
+    transform, scale = dataparser_frame(pipeline)
+    if cmd.points is not None:
+        vertices = ex.read_ply(cmd.points)
+        xyz = np.stack([vertices["x"], vertices["y"], vertices["z"]], 1).astype(np.float64)
+        rgb = (np.stack([vertices[c] for c in ("red", "green", "blue")], 1) if "red" in vertices
+               else np.zeros((len(xyz), 3), np.uint8))
+        res = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance)
+        instance, confidence = res["instance"], res["confidence"]
+    else:
+        fused = fused_surface_points(pipeline, cmd.voxel_size)
+        xyz = to_input_frame(fused["points"], transform, scale)
+        rgb, instance, confidence = fused["rgb"], fused["instance"], fused["confidence"]
+    sem_state = pipeline.model.semantics
+    inst_class = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else np.zeros(pipeline.model.config.num_instances, np.int64)
+    semantic = inst_class[instance]
+    ids, scores = instance_scores(instance, confidence)
+    if cmd.format == "scannet":
+        scene = cmd.scene_name or Path(pipeline.datamanager.config.dataparser.data).resolve().name
+        path = ex.write_scannet_predictions(cmd.output, scene, instance, ids, scores, inst_class[ids])
+        CONSOLE.print(f"Wrote {len(ids)} instance masks over {len(xyz)} points: {path}")
+        return
+    ex.write_labelled_points(cmd.output, xyz, rgb, instance, semantic, ids, scores, inst_class[ids],
+                             sem_state.class_names or None)
+    CONSOLE.print(f"Wrote {len(xyz)} points, {len(ids)} instances: {cmd.output}")
+
+
 Commands = Union[
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
     Annotated[Disambiguate, tyro.conf.subcommand("disambiguate")],
+    Annotated[Vote, tyro.conf.subcommand("vote")],
+    Annotated[RenderLabels, tyro.conf.subcommand("render-labels")],
+    Annotated[Export, tyro.conf.subcommand("export")],
+    Annotated[Eval, tyro.conf.subcommand("eval")],
 ]
 
 

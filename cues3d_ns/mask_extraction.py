@@ -14,20 +14,39 @@ from typing import List, Sequence, Tuple
 import numpy as np
 
 
-def majority_rendered_ids(mask_map: np.ndarray, rendered_ids: np.ndarray) -> np.ndarray:
+def majority_rendered_ids(mask_map: np.ndarray, rendered_ids: np.ndarray, ignore_zero: bool = False,
+                          empty: int = 0) -> np.ndarray:
     """For every mask t of ``mask_map`` (1..T), the rendered ID u with the largest overlap (paper Eq. 4).
 
     Returns an array ``out`` of length T + 1 with ``out[t] = argmax_u |[M̄ = u] ∩ [M = t]|`` (ties → smaller u);
-    ``out[0] = 0``. IDs of masks with no pixels are 0.
+    ``out[0] = 0``. With ``ignore_zero`` the value 0 of ``rendered_ids`` never wins (used to find a mask's
+    ground-truth object, where 0 is "unannotated"). Masks with no (counted) pixels get ``empty``.
     """
     t = mask_map.ravel().astype(np.int64)
     u = rendered_ids.ravel().astype(np.int64)
     num_t = int(t.max(initial=0)) + 1
     num_u = int(u.max(initial=0)) + 1
     counts = np.bincount(t * num_u + u, minlength=num_t * num_u).reshape(num_t, num_u)
+    if ignore_zero:
+        counts[:, 0] = 0
     out = counts.argmax(axis=1)  # argmax returns the first maximum → the smaller ID on ties
-    out[counts.sum(axis=1) == 0] = 0
+    out[counts.sum(axis=1) == 0] = empty
     out[0] = 0
+    return out
+
+
+def mask_gt_objects(masks: "MaskSet", mask_maps: Sequence[np.ndarray], gt_maps: Sequence[np.ndarray]) -> np.ndarray:
+    """The ground-truth object of every mask of ``masks`` (majority GT instance, -1 if it covers none).
+
+    Used to score the grouping before/after disambiguation with ARI/NMI (paper Tab. 7); -1 masks form one
+    cluster in :func:`cues3d_ns.grouping_metrics.grouping_scores`.
+    """
+    lut = {}
+    out = np.full(len(masks), -1, dtype=np.int64)
+    for i, (frame, mask_id) in enumerate(zip(masks.frame, masks.mask_id)):
+        if frame not in lut:
+            lut[frame] = majority_rendered_ids(mask_maps[frame], gt_maps[frame], ignore_zero=True, empty=-1)
+        out[i] = lut[frame][mask_id]
     return out
 
 

@@ -3,8 +3,10 @@
 The model is phase-agnostic: the pipeline puts the per-ray labels and the current phase into the batch
 (``instance_labels``, ``instance_phase``) from its checkpointed state, and the model picks the phase-1 Hungarian
 loss or the phase-3 cross-entropy from that. Outputs for the viewer / ``ns-render`` are float tensors only
-(nerfstudio's renderers reject integer outputs): ``instance_rgb`` (fixed colour per ID), ``instance_accumulation``,
-``instance_id`` (the argmax slot as a float, for ``raw-`` dumps) and, when asked for, the raw ``instance_logits``.
+(nerfstudio's renderers reject integer outputs): ``instance_rgb`` (fixed colour per ID), ``instance_overlay``
+(instance colours over the RGB render), ``instance_accumulation``, ``instance_id`` (the argmax slot as a float, for
+``raw-`` dumps), after semantic voting ``semantic_rgb`` / ``panoptic_rgb`` / ``semantic_id``, and, when asked for,
+the raw ``instance_logits``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 from cues3d_ns.instance_field import InstanceField
 from cues3d_ns.losses import hungarian_instance_loss, instance_cross_entropy
 from cues3d_ns.palette import instance_palette
+from cues3d_ns.semantic_state import SemanticState
 
 PHASE_HUNGARIAN = 1
 PHASE_CROSS_ENTROPY = 3
@@ -117,6 +120,8 @@ class Cues3DModel(NerfactoModel):
         self.instance_aabb = self.scene_box.aabb  # used when scene contraction is disabled
         # Not a parameter and not persistent: derived from num_instances, so old checkpoints stay loadable.
         self.register_buffer("instance_colors", torch.from_numpy(instance_palette(self.config.num_instances)), persistent=False)
+        # Filled by multi-view semantic voting after training; empty (no semantic outputs) until then.
+        self.semantics = SemanticState(self.config.num_instances)
 
     def get_param_groups(self) -> Dict[str, List[torch.nn.Parameter]]:
         groups = super().get_param_groups()
@@ -146,16 +151,21 @@ class Cues3DModel(NerfactoModel):
         logits = self.instance_field(positions)
         return torch.sum(weights * logits, dim=-2)
 
-    def instance_outputs(self, logits: Tensor, accumulation: Tensor) -> Dict[str, Tensor]:
-        """Viewer-friendly float outputs from rendered logits."""
+    def instance_outputs(self, logits: Tensor, accumulation: Tensor, rgb: Tensor) -> Dict[str, Tensor]:
+        """Viewer-friendly float outputs from rendered logits (nerfstudio's viewer and ns-render reject integers)."""
         probs = torch.softmax(logits, dim=-1)
         confidence, ids = probs.max(dim=-1)
-        return {
-            "instance_rgb": self.instance_colors.to(ids.device)[ids],
+        instance_rgb = self.instance_colors.to(ids.device)[ids]
+        out = {
+            "instance_rgb": instance_rgb,
+            "instance_overlay": 0.5 * rgb + 0.5 * instance_rgb,
             # Fraction of the ray's opacity assigned to its rendered instance (1 channel → colormapped).
             "instance_accumulation": (confidence[..., None] * accumulation).clamp(0.0, 1.0),
             "instance_id": ids[..., None].float(),
         }
+        if self.semantics.has_classes:
+            out.update(self.semantics.outputs(ids, self.instance_colors))
+        return out
 
     def get_outputs(self, ray_bundle: RayBundle):
         # Nerfacto.get_outputs, plus the instance head on the final samples (Nerfacto drops them in eval).
@@ -205,14 +215,14 @@ class Cues3DModel(NerfactoModel):
             outputs["instance_logits"] = instance_logits
         else:
             with torch.no_grad():
-                outputs.update(self.instance_outputs(instance_logits, accumulation))
+                outputs.update(self.instance_outputs(instance_logits, accumulation, rgb))
             if self.config.output_instance_logits:
                 outputs["instance_logits"] = instance_logits
         return outputs
 
     @torch.no_grad()
     def render_depth_and_instances(self, camera: Cameras, num_rays_per_chunk: Optional[int] = None) -> Dict[str, Tensor]:
-        """Depth, accumulation, argmax instance ID and the 3D surface point of every pixel of one camera (for phase 2).
+        """Depth, accumulation, colour, argmax instance ID with its probability, and the 3D surface point of every pixel of one camera (for phase 2).
 
         Chunked so that the U-channel logits never exist for a whole image; results are returned on the CPU.
         The camera should carry the refined pose (see :meth:`refined_train_camera`).
@@ -221,7 +231,7 @@ class Cues3DModel(NerfactoModel):
         height, width = ray_bundle.origins.shape[:2]
         chunk = num_rays_per_chunk or self.config.eval_num_rays_per_chunk
         flat = ray_bundle.flatten()
-        depths, ids, points, accs = [], [], [], []
+        depths, ids, points, accs, confs, rgbs = [], [], [], [], [], []
         was_training = self.training
         self.eval()
         try:
@@ -231,6 +241,8 @@ class Cues3DModel(NerfactoModel):
                 depth = out["depth"]
                 depths.append(depth.cpu())
                 accs.append(out["accumulation"].cpu())
+                confs.append((out["instance_accumulation"] / out["accumulation"].clamp(min=1e-6)).clamp(0, 1).cpu())
+                rgbs.append(out["rgb"].cpu())
                 ids.append(out["instance_id"][..., 0].to(torch.int32).cpu())
                 # nerfstudio depth is the distance along the unit ray direction.
                 points.append((rays.origins + rays.directions * depth).cpu())
@@ -239,6 +251,8 @@ class Cues3DModel(NerfactoModel):
         return {
             "depth": torch.cat(depths).view(height, width),
             "accumulation": torch.cat(accs).view(height, width),
+            "instance_confidence": torch.cat(confs).view(height, width),
+            "rgb": torch.cat(rgbs).view(height, width, 3),
             "instance_id": torch.cat(ids).view(height, width),
             "points": torch.cat(points).view(height, width, 3),
         }

@@ -31,7 +31,9 @@ from nerfstudio.utils.rich_utils import CONSOLE
 from cues3d_ns.datamanager import Cues3DDataManager, Cues3DDataManagerConfig
 from cues3d_ns.disambiguation import disambiguate
 from cues3d_ns.label_store import LabelStore
-from cues3d_ns.mask_extraction import MaskSet, corrected_maps
+from cues3d_ns.grouping_metrics import grouping_scores
+from cues3d_ns.label_io import data_root, fit_to_camera, read_label_map
+from cues3d_ns.mask_extraction import MaskSet, corrected_maps, mask_gt_objects
 from cues3d_ns.model import PHASE_CROSS_ENTROPY, PHASE_HUNGARIAN, Cues3DModel, Cues3DModelConfig
 
 
@@ -60,6 +62,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Pixels whose rendered opacity is below this have no reliable depth and are left out of the 3D masks."""
     save_corrected_maps: bool = True
     """Write the corrected maps M̃ as 16-bit PNGs into the run directory (for inspection)."""
+    gt_instance_dir: Optional[Path] = None
+    """GT instance maps <image stem>.png; when set (default: <scene>/gt/instance if it exists) phase 2 logs ARI/NMI of its mask grouping."""
 
 
 class Cues3DPipeline(VanillaPipeline):
@@ -169,6 +173,14 @@ class Cues3DPipeline(VanillaPipeline):
             "extraction_seconds": round(t1 - t0, 2),
             "disambiguation_seconds": round(t2 - t1, 2),
         }
+        grouping = self.score_grouping(masks, old_maps, new_ids)
+        if grouping is not None:
+            stats["grouping"] = grouping
+            CONSOLE.print(
+                "Phase 2 grouping vs GT objects: ARI {:.3f} → {:.3f}, NMI {:.3f} → {:.3f} (before → after)".format(
+                    grouping["before"]["ari"], grouping["after"]["ari"], grouping["before"]["nmi"], grouping["after"]["nmi"]
+                )
+            )
         if apply:
             self.labels.set_maps(new_maps)
             self.labels.phase.fill_(PHASE_CROSS_ENTROPY)
@@ -189,6 +201,43 @@ class Cues3DPipeline(VanillaPipeline):
             if self.config.save_corrected_maps:
                 self.write_label_pngs(new_maps, out / "corrected_instances")
         return stats
+
+    def score_grouping(self, masks: MaskSet, mask_maps: List[np.ndarray], new_ids: np.ndarray) -> Optional[Dict]:
+        """ARI/NMI of the masks' grouping against GT objects, before (rendered IDs, M̂) and after disambiguation."""
+        gt_dir = self.config.gt_instance_dir
+        if gt_dir is None:
+            candidate = data_root(Path(self.datamanager.config.dataparser.data)) / "gt" / "instance"
+            gt_dir = candidate if candidate.is_dir() else None
+        if gt_dir is None or len(masks) == 0:
+            return None
+        stems = [Path(p).stem for p in self.datamanager.train_dataparser_outputs.image_filenames]
+        paths = [Path(gt_dir) / f"{stem}.png" for stem in stems]
+        if not all(p.is_file() for p in paths):
+            CONSOLE.print(f"[yellow]No complete GT instance maps in {gt_dir}; skipping the grouping scores.")
+            return None
+        gt_maps = [fit_to_camera(read_label_map(p, "GT instance map"), *m.shape, p, "GT instance map")
+                   for p, m in zip(paths, mask_maps)]
+        truth = mask_gt_objects(masks, mask_maps, gt_maps)
+        return {
+            "gt_dir": str(gt_dir),
+            "before": grouping_scores(np.asarray(masks.group_ids), truth),
+            "after": grouping_scores(np.asarray(new_ids), truth),
+        }
+
+    def after_training(self, run_dir: Path) -> bool:
+        """Multi-view semantic voting when the scene has 2D semantic maps; True when the model changed."""
+        from cues3d_ns.inference import save_vote_result, vote_semantics
+
+        if self.phase != PHASE_CROSS_ENTROPY:
+            return False
+        result = vote_semantics(self)
+        if result is None:
+            CONSOLE.print("No semantics/ + classes.txt in the scene: skipping semantic voting.")
+            return False
+        save_vote_result(Path(run_dir), result)
+        labelled = int((result["instance_class"][1:] > 0).sum())
+        CONSOLE.print(f"Semantic voting: {labelled} instances labelled with {len(result['class_names']) - 1} classes")
+        return True
 
     def write_label_pngs(self, maps: List[np.ndarray], folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)

@@ -38,3 +38,7 @@ class Cues3DTrainer(Trainer):
             super().train()
         finally:
             self.config.max_num_iterations = total
+        # Post-training steps of the method (multi-view semantic voting); what they add to the model is saved
+        # into the final checkpoint, so ns-viewer / ns-render can show it.
+        if not self.stop_training and hasattr(self.pipeline, "after_training") and self.pipeline.after_training(self.base_dir):
+            self.save_checkpoint(self.step)

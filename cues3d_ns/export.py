@@ -1,0 +1,127 @@
+"""Writing labelled 3D output: PLY, NPZ and the ScanNet benchmark prediction layout (numpy only).
+
+PLY is written with plain numpy (binary little-endian, scalar vertex properties) so the core never needs open3d;
+the files open in open3d, MeshLab and CloudCompare. ``read_ply`` reads the vertices of ascii or binary PLYs (e.g.
+ScanNet's ``*_vh_clean_2.ply``), ignoring faces.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
+    "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
+    "double": "f8", "float64": "f8",
+}
+_NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float",
+                 "f8": "double"}
+
+
+def write_ply(path: Path, properties: Dict[str, np.ndarray]) -> None:
+    """Write a vertex-only binary PLY; ``properties`` maps names (x, y, z, red, …) to (N,) arrays, in order."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = len(next(iter(properties.values())))
+    dtype = []
+    for name, values in properties.items():
+        values = np.asarray(values)
+        if len(values) != n:
+            raise ValueError(f"property {name} has {len(values)} values, expected {n}")
+        dtype.append((name, values.dtype.newbyteorder("<").str))
+    data = np.empty(n, dtype=dtype)
+    for name, values in properties.items():
+        data[name] = values
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    header += [f"property {_NUMPY_TO_PLY[np.dtype(t).str[1:]]} {name}" for name, t in dtype]
+    header.append("end_header")
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(data.tobytes())
+
+
+def read_ply(path: Path) -> Dict[str, np.ndarray]:
+    """Vertex properties of a PLY file (ascii or binary little/big endian) as a dict of arrays."""
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path}: not a PLY file")
+        fmt, props, count, in_vertex = None, [], 0, False
+        while True:
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: truncated PLY header")
+            words = line.decode("ascii", "replace").split()
+            if not words:
+                continue
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                in_vertex = words[1] == "vertex"
+                if in_vertex:
+                    count = int(words[2])
+            elif words[0] == "property" and in_vertex:
+                if words[1] == "list":
+                    raise ValueError(f"{path}: list properties on vertices are not supported")
+                props.append((words[2], _PLY_TYPES[words[1]]))
+            elif words[0] == "end_header":
+                break
+        if fmt == "ascii":
+            table = np.loadtxt(f, max_rows=count, ndmin=2)
+            return {name: table[:, k].astype(t) for k, (name, t) in enumerate(props)}
+        order = "<" if fmt == "binary_little_endian" else ">"
+        dtype = np.dtype([(name, order + t) for name, t in props])
+        data = np.frombuffer(f.read(dtype.itemsize * count), dtype=dtype, count=count)
+        return {name: data[name].astype(data[name].dtype.newbyteorder("=")) for name, _ in props}
+
+
+def ply_points(path: Path) -> np.ndarray:
+    v = read_ply(path)
+    return np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+
+
+def write_labelled_points(path: Path, xyz: np.ndarray, rgb: np.ndarray, instance: np.ndarray,
+                          semantic: Optional[np.ndarray] = None, instance_ids: Optional[np.ndarray] = None,
+                          instance_scores: Optional[np.ndarray] = None,
+                          instance_semantic: Optional[np.ndarray] = None, class_names: Optional[Sequence[str]] = None) -> None:
+    """Labelled points as ``.ply`` (x y z red green blue instance semantic) or ``.npz`` (arrays + per-instance)."""
+    path = Path(path)
+    semantic = np.zeros(len(xyz), np.int32) if semantic is None else semantic
+    rgb8 = np.clip(np.asarray(rgb) * (255.0 if np.asarray(rgb).dtype.kind == "f" else 1.0), 0, 255).round().astype(np.uint8)
+    if path.suffix == ".ply":
+        write_ply(path, {"x": xyz[:, 0].astype(np.float32), "y": xyz[:, 1].astype(np.float32),
+                         "z": xyz[:, 2].astype(np.float32), "red": rgb8[:, 0], "green": rgb8[:, 1], "blue": rgb8[:, 2],
+                         "instance": instance.astype(np.int32), "semantic": semantic.astype(np.int32)})
+    elif path.suffix == ".npz":
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(
+            path, points=xyz.astype(np.float32), colors=rgb8, instance=instance.astype(np.int32),
+            semantic=semantic.astype(np.int32),
+            instance_ids=np.asarray([] if instance_ids is None else instance_ids, np.int32),
+            instance_scores=np.asarray([] if instance_scores is None else instance_scores, np.float32),
+            instance_semantic=np.asarray([] if instance_semantic is None else instance_semantic, np.int32),
+            class_names=np.asarray(list(class_names or []), dtype=str),
+        )
+    else:
+        raise ValueError(f"{path}: output must end in .ply or .npz")
+
+
+def write_scannet_predictions(folder: Path, scene: str, instance: np.ndarray, instance_ids: np.ndarray,
+                              instance_scores: np.ndarray, instance_labels: np.ndarray) -> Path:
+    """The ScanNet instance benchmark's prediction layout for one scene.
+
+    ``folder/<scene>.txt`` has one line per instance, ``pred_mask/<scene>_<k>.txt <label id> <confidence>``, and
+    each ``pred_mask`` file has one 0/1 per vertex (in the order of the evaluated point cloud).
+    """
+    folder = Path(folder)
+    (folder / "pred_mask").mkdir(parents=True, exist_ok=True)
+    lines = []
+    for k, (iid, score, label) in enumerate(zip(instance_ids, instance_scores, instance_labels)):
+        rel = f"pred_mask/{scene}_{k:03d}.txt"
+        np.savetxt(folder / rel, (instance == iid).astype(np.uint8), fmt="%d")
+        lines.append(f"{rel} {int(label)} {float(score):.6f}")
+    summary = folder / f"{scene}.txt"
+    summary.write_text("\n".join(lines) + ("\n" if lines else ""))
+    return summary
