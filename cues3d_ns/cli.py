@@ -8,6 +8,8 @@
     cues3d render-labels --load-config RUN/config.yml --split test --output DIR
     cues3d export --load-config RUN/config.yml --output OUT.ply [--points SCAN.ply] [--format scannet]
     cues3d eval --load-config RUN/config.yml --gt SCENE/gt
+    cues3d convert {scannet,replica,scannetpp} ...    public datasets → the cues3d layout
+    cues3d masks {import,sam} ...                     CropFormer/SAM/PNG masks → instances/
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ import tyro
 from typing_extensions import Annotated
 
 from nerfstudio.utils.rich_utils import CONSOLE
+
+from cues3d_ns.datasets import ConvertReplica, ConvertScanNet, ConvertScanNetpp
+from cues3d_ns.mask_import import MasksImport, MasksSam
 
 
 @dataclass
@@ -156,6 +161,14 @@ class Vote:
     """Class list, one name per line, line 0 'unlabeled' (default: the scene's classes.txt)."""
     stuff: Optional[List[str]] = None
     """Class names treated as stuff (default: wall floor ceiling, the ScanNet convention)."""
+    clip_checkpoint: Optional[Path] = None
+    """'Cues3D (CLIP)': vote with CLIP mask scores instead of semantic maps, from this local weights file."""
+    clip_model: str = "ViT-B-16"
+    """open_clip model name of --clip-checkpoint."""
+    clip_config_file: Optional[Path] = None
+    """Optional open_clip model-config JSON for a custom architecture."""
+    clip_threshold: float = 0.7
+    """Masks whose best class probability (softmax over the class prompts) is below this cast no vote (paper: 0.7)."""
 
     def main(self) -> None:
         import torch
@@ -163,9 +176,16 @@ class Vote:
         from cues3d_ns.inference import load_pipeline, run_dir_of, save_vote_result, vote_semantics
 
         _, pipeline, step = load_pipeline(self.load_config, test_mode="inference")
-        result = vote_semantics(pipeline, self.semantics, self.classes, self.stuff)
+        if self.clip_checkpoint is not None:
+            from cues3d_ns.inference import vote_with_clip
+
+            result = vote_with_clip(pipeline, self.clip_model, self.clip_checkpoint, self.classes, self.stuff,
+                                    self.clip_threshold, self.clip_config_file)
+        else:
+            result = vote_semantics(pipeline, self.semantics, self.classes, self.stuff)
         if result is None:
-            raise SystemExit("cues3d vote: no semantic maps / classes.txt found (pass --semantics and --classes)")
+            raise SystemExit("cues3d vote: no semantic maps / classes.txt found (pass --semantics and --classes, "
+                             "or --clip-checkpoint)")
         run_dir = run_dir_of(self.load_config)
         save_vote_result(run_dir, result)
         # Put the votes into the latest checkpoint too, so ns-viewer / ns-render show semantic_rgb / panoptic_rgb.
@@ -176,6 +196,70 @@ class Vote:
         torch.save(state, ckpts[-1])
         labelled = int((result["instance_class"][1:] > 0).sum())
         CONSOLE.print(f"Labelled {labelled} instances; wrote {run_dir / 'instance_classes.json'} and updated {ckpts[-1].name}")
+
+
+@dataclass
+class Query:
+    """Open-vocabulary 3D object query: rank the run's instances by similarity to a text (needs local CLIP weights)."""
+
+    load_config: Path
+    """The run's config.yml."""
+    text: str
+    """What to look for, e.g. 'a blue chair'."""
+    clip_checkpoint: Optional[Path] = None
+    """Local CLIP weights file (required; nothing is downloaded)."""
+    clip_model: str = "ViT-B-16"
+    """open_clip model name of --clip-checkpoint."""
+    clip_config_file: Optional[Path] = None
+    """Optional open_clip model-config JSON for a custom architecture."""
+    top_k: int = 5
+    """How many instances to print."""
+    output: Optional[Path] = None
+    """Image of the best views with the hits highlighted (default: RUN/query_<text>.png)."""
+
+    def main(self) -> None:
+        import re
+
+        import cv2
+        import numpy as np
+
+        from cues3d_ns.inference import load_pipeline, run_dir_of
+        from cues3d_ns.query import (compute_instance_embeddings, load_clip_cached, rank_with_embeddings,
+                                     store_embeddings_in_checkpoint, training_images)
+
+        if self.clip_checkpoint is None:
+            raise SystemExit("cues3d query needs CLIP weights from a local file: --clip-checkpoint PATH "
+                             "(e.g. open_clip's ViT-B-16 weights); nothing is downloaded")
+        _, pipeline, _ = load_pipeline(self.load_config, test_mode="inference")
+        clip = load_clip_cached(self.clip_model, self.clip_checkpoint, str(pipeline.model.device), self.clip_config_file)
+        emb = pipeline.model.semantics.instance_embeddings.cpu().numpy()
+        if emb.size == 0:
+            emb = compute_instance_embeddings(pipeline, clip)
+            store_embeddings_in_checkpoint(run_dir_of(self.load_config), emb)
+        ranked = rank_with_embeddings(self.text, clip, emb, self.top_k)
+        sem = pipeline.model.semantics
+        names = sem.class_names
+        for rank, (iid, score) in enumerate(ranked, 1):
+            cls = int(sem.instance_class[iid]) if sem.has_classes else 0
+            CONSOLE.print(f"{rank}. instance {iid:3d}  score {score:.3f}  {names[cls] if cls and cls < len(names) else ''}")
+        if not ranked:
+            CONSOLE.print("No instance has a CLIP feature.")
+            return
+        # Best views: the training views where the top hit covers the most pixels, hit highlighted.
+        maps = pipeline.labels.all_maps()
+        best = ranked[0][0]
+        order = np.argsort([-(m == best).sum() for m in maps])[:3]
+        images = list(training_images(pipeline))
+        tiles = []
+        for i in order:
+            img = images[i].astype(np.float32)
+            hit = np.isin(maps[i], [iid for iid, _ in ranked[:1]])
+            img[~hit] *= 0.3
+            img[hit] = 0.5 * img[hit] + 0.5 * np.array([255, 40, 40])
+            tiles.append(img.astype(np.uint8))
+        out = self.output or run_dir_of(self.load_config) / f"query_{re.sub(r'[^a-zA-Z0-9]+', '_', self.text).strip('_')}.png"
+        cv2.imwrite(str(out), np.concatenate(tiles, axis=1)[..., ::-1])
+        CONSOLE.print(f"Wrote {out}")
 
 
 @dataclass
@@ -235,6 +319,8 @@ class Export:
     """Visibility test for --points: a point takes a view's label only within this distance (metres) of its rendered depth."""
     scene_name: Optional[str] = None
     """Scene name for the ScanNet layout (default: the scene folder's name)."""
+    min_accumulation: float = 0.5
+    """Pixels with less rendered opacity carry no label (no surface there)."""
 
     def main(self) -> None:
         export_points(self)
@@ -258,6 +344,8 @@ class Eval:
     """Also report per-class 3D AP (semantic instance segmentation)."""
     depth_tolerance: float = 0.05
     """Visibility test (metres) when projecting labels onto the points."""
+    min_accumulation: float = 0.5
+    """Pixels with less rendered opacity carry no label (no surface there)."""
 
     def main(self) -> None:
         from cues3d_ns.evaluation import evaluate_run
@@ -279,10 +367,10 @@ def export_points(cmd: Export) -> None:
         xyz = np.stack([vertices["x"], vertices["y"], vertices["z"]], 1).astype(np.float64)
         rgb = (np.stack([vertices[c] for c in ("red", "green", "blue")], 1) if "red" in vertices
                else np.zeros((len(xyz), 3), np.uint8))
-        res = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance)
+        res = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance, cmd.min_accumulation)
         instance, confidence = res["instance"], res["confidence"]
     else:
-        fused = fused_surface_points(pipeline, cmd.voxel_size)
+        fused = fused_surface_points(pipeline, cmd.voxel_size, cmd.min_accumulation)
         xyz = to_input_frame(fused["points"], transform, scale)
         rgb, instance, confidence = fused["rgb"], fused["instance"], fused["confidence"]
     sem_state = pipeline.model.semantics
@@ -299,14 +387,44 @@ def export_points(cmd: Export) -> None:
     CONSOLE.print(f"Wrote {len(xyz)} points, {len(ids)} instances: {cmd.output}")
 
 
+@dataclass
+class Convert:
+    """Convert a public dataset scene (ScanNet v2/200, Replica, ScanNet++) to the cues3d layout."""
+
+    dataset: tyro.conf.OmitSubcommandPrefixes[Union[
+        Annotated[ConvertScanNet, tyro.conf.subcommand("scannet")],
+        Annotated[ConvertReplica, tyro.conf.subcommand("replica")],
+        Annotated[ConvertScanNetpp, tyro.conf.subcommand("scannetpp")],
+    ]]
+
+    def main(self) -> None:
+        self.dataset.main()
+
+
+@dataclass
+class Masks:
+    """Write per-image 2D instance masks into a scene's instances/ (import CropFormer/SAM/PNG output, or run SAM)."""
+
+    command: tyro.conf.OmitSubcommandPrefixes[Union[
+        Annotated[MasksImport, tyro.conf.subcommand("import")],
+        Annotated[MasksSam, tyro.conf.subcommand("sam")],
+    ]]
+
+    def main(self) -> None:
+        self.command.main()
+
+
 Commands = Union[
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
     Annotated[Disambiguate, tyro.conf.subcommand("disambiguate")],
     Annotated[Vote, tyro.conf.subcommand("vote")],
+    Annotated[Query, tyro.conf.subcommand("query")],
     Annotated[RenderLabels, tyro.conf.subcommand("render-labels")],
     Annotated[Export, tyro.conf.subcommand("export")],
     Annotated[Eval, tyro.conf.subcommand("eval")],
+    Annotated[Convert, tyro.conf.subcommand("convert")],
+    Annotated[Masks, tyro.conf.subcommand("masks")],
 ]
 
 

@@ -45,7 +45,10 @@ Design choices (documented where the paper is silent or ambiguous)
   labels that sit in one cloud are never compared again, so only a bridging ``lb`` can join
   them), but it also lets one under-segmented mask that covers two touching look-alikes chain
   them into one instance.  Since wrongly merged instances cannot be undone later while a split
-  object only costs a duplicate ID, the paper-faithful ``"best"`` is the default.
+  object only costs a duplicate ID, the paper-faithful ``"best"`` is the default.  (On the
+  synthetic ScanNet-scale benchmark, whose look-alikes stand >= 1 m apart so that the failure
+  mode never occurs, ``"union"`` scores ARI 0.997 against 0.992: it repairs fragmented views of
+  large objects.  Real scenes with touching look-alikes may reverse that; both are available.)
 * **Direction.**  Only ``B -> A`` queries are made, as in Alg. 1.  (SAM3D also runs ``A -> B``.)
 * **Thresholds.**  The paper's strict ``o_ab > less / 2`` is used; the reference notes describe
   SAM3D's ``overlap >= 0.5 * min(...)``.  We follow the paper (evaluated exactly in integers as
@@ -54,9 +57,14 @@ Design choices (documented where the paper is silent or ambiguous)
 * **Empty masks** (no finite points) never enter the tree -- they carry no geometry and including
   them would only shift the pairing of the others -- and each gets its own new ID.  Non-finite
   points (NaN/inf depth) are ignored.
-* **Units.**  All three geometric parameters are in the units of ``points``; voxel keys are
-  ``floor(p / voxel_size)``.  Scaling points and both distances by ``s`` gives the same result,
-  which is how the model converts the paper's metres into nerfstudio's rescaled frame.
+* **Units.**  ``voxel_size`` and ``match_distance`` are in the units of ``points`` (voxel keys
+  are ``floor(p / voxel_size)``) and ``min_matches`` counts voxel representatives, so scaling the
+  points and both distances by ``s`` gives the same result -- which is how the model converts the
+  paper's metres into nerfstudio's rescaled frame.
+* **Pre-down-sampled input.**  Masks already reduced with :func:`voxel_downsample` on the same
+  grid give the same voxels (up to float32 rounding of means that sit on a voxel face), but each
+  representative then weighs 1 instead of its point count, so merged representatives become
+  unweighted means of the masks' voxel means -- a slight, harmless change of the geometry.
 
 Implementation
 --------------
@@ -109,7 +117,7 @@ class DisambiguationStats:
     num_groups: int  # distinct rendered IDs, i.e. instances *before* disambiguation
     num_instances: int  # distinct output IDs, i.e. instances *after* disambiguation
     num_split_groups: int  # groups that were split into more than one instance
-    num_merges: int  # label joins performed over all comparisons (masks - instances, per group)
+    num_merges: int  # label joins, i.e. non-empty masks minus their instances
     num_comparisons: int  # pairwise cloud comparisons (tree nodes)
     max_rounds: int  # depth of the deepest merge tree
     num_leaf_voxels: int  # voxelized points of all masks (the size of the initial clouds)
@@ -168,7 +176,7 @@ def _as_points(p) -> np.ndarray:
     """Validate one mask's points as a (Q, 3) float array (float32 stays float32: no copy)."""
     a = np.asarray(p)
     if a.size == 0:
-        return np.empty((0, 3), dtype=np.float64)
+        return np.empty((0, 3), dtype=a.dtype if np.issubdtype(a.dtype, np.floating) else np.float64)
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"each mask's points must have shape (Q, 3), got {a.shape}")
     if not np.issubdtype(a.dtype, np.floating):
@@ -176,28 +184,16 @@ def _as_points(p) -> np.ndarray:
     return a
 
 
-def _bounds(a: np.ndarray):
-    """Per-axis min/max as float64 (3,) arrays.  Column-wise: far faster than ``min(axis=0)``."""
-    lo = np.array([a[:, k].min() for k in range(3)], dtype=np.float64)
-    hi = np.array([a[:, k].max() for k in range(3)], dtype=np.float64)
-    return lo, hi
+def _prepare(p) -> np.ndarray:
+    """Validated finite points of one mask.
 
-
-def _prepare(p) -> Tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]:
-    """Validated finite points of one mask and their bounds (``None`` bounds: empty mask).
-
-    NaN and +-inf propagate into the bounds, so the (rare) filtering pass only runs when needed.
+    NaN and +-inf propagate into a sum (a fast contiguous pass), so the exact row filter only
+    runs when something is off; an overflowing sum just triggers that filter too.
     """
     a = _as_points(p)
-    if a.shape[0] == 0:
-        return a, None, None
-    lo, hi = _bounds(a)
-    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+    if a.shape[0] and not np.isfinite(a.sum()):
         a = a[np.isfinite(a).all(axis=1)]
-        if a.shape[0] == 0:
-            return a, None, None
-        lo, hi = _bounds(a)
-    return a, lo, hi
+    return a
 
 
 def _reduce(keys: np.ndarray, xyz: np.ndarray, w: np.ndarray):
@@ -211,20 +207,13 @@ def _reduce(keys: np.ndarray, xyz: np.ndarray, w: np.ndarray):
     return sk[starts], sums / wsum[:, None], wsum
 
 
-def _dense_cells(fk, sizes, mlo, mdim):
-    """Per-mask dense cell index of every point, or ``None`` when the grids would be too sparse.
+def _local_cells(fk, sizes, mlo, mdim) -> np.ndarray:
+    """Index of every point's voxel in its own mask's bounding grid (x-major), as float64.
 
-    Mask ``m`` gets the cells ``off[m] .. off[m] + prod(mdim[m])`` of one dense array (its own
-    bounding grid, x-major), so ``np.bincount`` can replace a sort of the whole chunk.
+    Exact: the grids are checked to hold fewer than 2^52 cells.  A python loop over masks keeps
+    the per-mask constants scalar (cheaper than repeating them per point).
     """
-    vol = np.prod(mdim, axis=1)
-    off = np.concatenate(([0.0], np.cumsum(vol)))
-    total = float(off[-1])
     P = fk[0].shape[0]
-    # Dense counting pays off while the grids are not much larger than the points (masks with
-    # far outliers have huge, empty boxes); the float64 keys must also stay exact.
-    if total > 4 * P + (1 << 20) or total >= 2.0**52:
-        return None
     cell = np.empty(P, dtype=np.float64)
     tmp = np.empty(P, dtype=np.float64)
     s = 0
@@ -238,117 +227,136 @@ def _dense_cells(fk, sizes, mlo, mdim):
         t *= dz
         c += t
         c += fk[2][s:e]
-        c += off[m] - mlo[m, 2]
+        c -= mlo[m, 2]
         s = e
-    del tmp
-    return cell.astype(np.int64), off, int(total)
+    return cell
 
 
-def _leaf_voxels(
-    masks: Sequence[np.ndarray],
-    bounds: Sequence[Tuple[np.ndarray, np.ndarray]],
-    voxel_size: float,
-) -> Tuple[List[_Cloud], int]:
-    """Voxelize every mask (finite, non-empty) of one group; ``bounds``: each mask's min/max.
+def _leaf_voxels(masks: Sequence[np.ndarray], voxel_size: float) -> Tuple[List[_Cloud], int]:
+    """Voxelize every (finite, non-empty) mask of one group.
 
     Returns one cloud per mask, labelled with the mask's position in ``masks``, and the size
     ``nvox`` of the group's voxel key space (``0 <= vox < nvox``).  Keys are shared by the whole
     group so that merged clouds can be re-voxelized per ``(label, voxel)``.  Voxel of a point:
-    ``floor(p / voxel_size)``; representative: the mean of the voxel's points (float64).
-    Each mask's voxels come in x-major order.
+    ``floor(p / voxel_size)``; representative: the mean of the voxel's points (float64); each
+    mask's voxels come in x-major order.
+
+    Consecutive masks are processed in chunks of about ``_CHUNK_POINTS`` points.  Each point gets
+    the index of its voxel in its mask's bounding grid; the voxels are then reduced by counting
+    (``np.bincount`` over the chunk's concatenated grids) or, when the grids are mostly empty
+    (masks with far outliers), by one sort.
     """
     L = len(masks)
-    blo = np.array([b[0] for b in bounds])
-    bhi = np.array([b[1] for b in bounds])
-    # Voxel index ranges: floor is monotone, so the bounds' voxels are the extreme voxels.
-    mlo = np.floor(blo / voxel_size)
-    mdim = np.floor(bhi / voxel_size) - mlo + 1
-    ilo = mlo.min(axis=0)
-    dims = [int(d) for d in (mdim + mlo).max(axis=0) - ilo]  # python ints: no overflow
-    nvox = dims[0] * dims[1] * dims[2]
     sizes = np.array([m.shape[0] for m in masks], dtype=np.int64)
+    chunks, start, acc = [], 0, 0
+    for i, q in enumerate(sizes.tolist()):
+        acc += q
+        if acc >= _CHUNK_POINTS or i == L - 1:
+            chunks.append((start, i + 1))
+            start, acc = i + 1, 0
 
-    # Group keys x * d1 * d2 + y * d2 + z (offset indices), exact in float64 below 2^53.
-    packed = nvox < (1 << 53) and L * nvox < _KEY_LIMIT
-    if packed:
-        # Consecutive masks in chunks of about _CHUNK_POINTS raw points bound the temporaries.
-        chunks, start, acc = [], 0, 0
-        for i, q in enumerate(sizes.tolist()):
-            acc += q
-            if acc >= _CHUNK_POINTS or i == L - 1:
-                chunks.append((start, i + 1))
-                start, acc = i + 1, 0
-    else:
-        chunks = [(0, L)]
-
-    leaves: List[_Cloud] = []
+    blo = np.empty((L, 3))  # raw bounds of every mask: its cloud's box
+    bhi = np.empty((L, 3))
+    parts = []  # per chunk: mask, absolute voxel index (3 columns), mean, count
     for s, e in chunks:
         # (3, P) layout: every per-axis operation below then runs on contiguous memory.
-        cols = np.concatenate([m.T for m in masks[s:e]], axis=1)
-        fk = [np.floor(np.divide(cols[k], voxel_size, dtype=np.float64)) for k in range(3)]
-        dense = _dense_cells(fk, sizes[s:e], mlo[s:e], mdim[s:e]) if packed else None
-        if dense is not None:
-            # Counting path: one bincount per coordinate over the masks' dense grids.
-            cell, off, total = dense
-            del fk
-            cnt = np.bincount(cell, minlength=total)
-            occ = np.flatnonzero(cnt)
-            wsum = cnt[occ].astype(np.float64)
-            mean = np.stack(
-                [np.bincount(cell, weights=cols[k], minlength=total)[occ] for k in range(3)], axis=1
-            )
-            del cell, cnt, cols
-            # Back from (mask, local cell) to the group's voxel key.
-            m = np.searchsorted(off, occ.astype(np.float64), side="right") - 1
-            loc = occ - off[m].astype(np.int64)
-            md = mdim[s:e].astype(np.int64)[m]
-            lx, r = np.divmod(loc, md[:, 1] * md[:, 2])
-            ly, lz = np.divmod(r, md[:, 2])
-            g = (mlo[s:e].astype(np.int64) - ilo.astype(np.int64))[m]
-            vox = ((lx + g[:, 0]) * dims[1] + (ly + g[:, 1])) * dims[2] + (lz + g[:, 2])
-            lab = m + s
-            del loc, md, lx, ly, lz, r, g
+        # float64 once here, rather than inside every divide and weighted bincount below.
+        cols = np.concatenate([m.T for m in masks[s:e]], axis=1, dtype=np.float64)
+        n = sizes[s:e]
+        starts = np.concatenate(([0], np.cumsum(n)[:-1]))
+        for k in range(3):
+            blo[s:e, k] = np.minimum.reduceat(cols[k], starts)
+            bhi[s:e, k] = np.maximum.reduceat(cols[k], starts)
+        fk = []
+        for k in range(3):
+            f = np.divide(cols[k], voxel_size)
+            fk.append(np.floor(f, out=f))
+        # floor is monotone: the bounds' voxels are the extreme voxels of each mask.
+        mlo = np.floor(blo[s:e] / voxel_size)
+        mdim = np.floor(bhi[s:e] / voxel_size) - mlo + 1
+        vol = np.prod(mdim, axis=1)
+        P = cols.shape[1]
+        owner = np.arange(e - s, dtype=np.int64)
+        maxvol, total = float(vol.max()), float(vol.sum())
+        if maxvol < 2.0**52 and total <= 4 * P + (1 << 20):
+            mode = "count"  # the grids are small: count into them
+        elif maxvol < 2.0**52 and (e - s) * int(maxvol) < _KEY_LIMIT:
+            mode = "sort"  # mostly empty grids (masks with far outliers): sort (mask, cell) keys
         else:
-            if packed:
-                kf = (fk[0] - ilo[0]) * float(dims[1] * dims[2])
-                kf += (fk[1] - ilo[1]) * float(dims[2])
-                kf += fk[2] - ilo[2]
-                vkey = kf.astype(np.int64)
-                del kf
-            else:
-                # Huge extent in voxels (tiny voxel_size against the scene): number the group's
-                # occupied voxels instead; there are at most as many as points, so keys fit.
-                ijk = np.stack(fk, axis=1).astype(np.int64)
-                uniq, vkey = np.unique(ijk, axis=0, return_inverse=True)
-                vkey = vkey.reshape(-1).astype(np.int64)
-                nvox = int(uniq.shape[0])
-                del ijk, uniq
-                if L * nvox >= _KEY_LIMIT:  # pragma: no cover - needs ~2^31 masks x points
-                    raise ValueError("group too large for int64 (label, voxel) keys")
+            mode = "rows"  # grids beyond exact float64/int64 keys (voxel_size tiny vs scene)
+        if mode != "rows":
+            local = _local_cells(fk, n, mlo, mdim).astype(np.int64)
             del fk
-            # Sorting path: one argsort groups the points by (mask, voxel).
-            ckey = np.repeat(np.arange(s, e, dtype=np.int64), sizes[s:e]) * nvox + vkey
-            del vkey
-            order = np.argsort(ckey)
-            sk = ckey[order]
-            del ckey
-            starts = np.flatnonzero(np.concatenate(([True], sk[1:] != sk[:-1])))
-            wsum = np.diff(np.append(starts, sk.shape[0])).astype(np.float64)
-            mean = np.stack(
-                [np.add.reduceat(cols[k][order], starts, dtype=np.float64) for k in range(3)],
-                axis=1,
-            )
-            lab, vox = np.divmod(sk[starts], nvox)
-            del cols, order, sk
-        mean /= wsum[:, None]
-        # Rows are sorted by mask, so each mask's voxels form one contiguous run.
-        run = np.searchsorted(lab, np.arange(s, e + 1, dtype=np.int64))
-        for i in range(e - s):
-            a, b = run[i], run[i + 1]
-            # Voxel means lie inside the raw points' box: a free, conservative bounding box.
-            leaves.append(
-                _Cloud(lab[a:b], vox[a:b], mean[a:b], wsum[a:b], *bounds[s + i], lab[a : a + 1])
-            )
+            md = mdim.astype(np.int64)
+            if mode == "count":
+                # The chunk's grids side by side in one dense array.
+                base = np.concatenate(([0], np.cumsum(md.prod(axis=1))[:-1]))
+                cell = local + np.repeat(base, n)
+                del local
+                cnt = np.bincount(cell, minlength=int(total))
+                occ = np.flatnonzero(cnt)
+                w = cnt[occ].astype(np.float64)
+                sums = [np.bincount(cell, weights=cols[k], minlength=int(total))[occ] for k in range(3)]
+                del cell, cnt
+                m = np.searchsorted(base, occ, side="right") - 1
+            else:
+                key = local + np.repeat(owner * int(maxvol), n)
+                del local
+                order = np.argsort(key)
+                sk = key[order]
+                del key
+                first = np.flatnonzero(np.concatenate(([True], sk[1:] != sk[:-1])))
+                w = np.diff(np.append(first, P)).astype(np.float64)
+                sums = [np.add.reduceat(cols[k][order], first) for k in range(3)]
+                m, occ = np.divmod(sk[first], int(maxvol))
+                base = np.zeros(e - s, dtype=np.int64)
+                del order, sk
+            loc = occ - base[m]
+            lx, r = np.divmod(loc, md[m, 1] * md[m, 2])
+            ly, lz = np.divmod(r, md[m, 2])
+            ijk = np.stack((lx, ly, lz), axis=1) + mlo.astype(np.int64)[m]
+            del loc, lx, ly, lz, r
+        else:
+            # Unique (mask, i, j, k) rows: slow, but only for absurd voxel sizes.
+            ijk = np.stack(fk, axis=1).astype(np.int64)
+            del fk
+            rows = np.column_stack((np.repeat(owner, n), ijk))
+            uniq, inv = np.unique(rows, axis=0, return_inverse=True)
+            inv = inv.reshape(-1)
+            w = np.bincount(inv).astype(np.float64)
+            sums = [np.bincount(inv, weights=cols[k]) for k in range(3)]
+            m, ijk = uniq[:, 0], uniq[:, 1:]
+            del rows, uniq, inv
+        xyz = np.stack(sums, axis=1)
+        xyz /= w[:, None]
+        parts.append((m + s, ijk, xyz, w))
+        del cols, sums
+
+    lab, ijk, xyz, w = (np.concatenate([p[k] for p in parts]) for k in range(4))
+    del parts
+    ilo = np.floor(blo.min(axis=0) / voxel_size).astype(np.int64)
+    dims = [int(d) for d in np.floor(bhi.max(axis=0) / voxel_size).astype(np.int64) - ilo + 1]
+    nvox = dims[0] * dims[1] * dims[2]  # python ints: no overflow
+    if L * nvox < _KEY_LIMIT:
+        g = ijk - ilo
+        vox = (g[:, 0] * dims[1] + g[:, 1]) * dims[2] + g[:, 2]
+    else:
+        # Huge extent in voxels: number the group's occupied voxels instead (lexicographic, so
+        # the x-major order is kept); there are at most as many as points, so keys fit.
+        uniq, vox = np.unique(ijk, axis=0, return_inverse=True)
+        vox = vox.reshape(-1).astype(np.int64)
+        nvox = int(uniq.shape[0])
+        if L * nvox >= _KEY_LIMIT:  # pragma: no cover - needs ~2^31 masks x voxels
+            raise ValueError("group too large for int64 (label, voxel) keys")
+    del ijk
+
+    # Rows are sorted by mask, so each mask's voxels form one contiguous run.
+    run = np.searchsorted(lab, np.arange(L + 1, dtype=np.int64))
+    leaves = []
+    for i in range(L):
+        a, b = run[i], run[i + 1]
+        # Voxel means lie inside the raw points' box: a free, conservative bounding box.
+        leaves.append(_Cloud(lab[a:b], vox[a:b], xyz[a:b], w[a:b], blo[i], bhi[i], lab[a : a + 1]))
     return leaves, nvox
 
 
@@ -362,10 +370,10 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """
     if not voxel_size > 0:
         raise ValueError("voxel_size must be > 0")
-    a, lo, hi = _prepare(points)
-    if lo is None:
+    a = _prepare(points)
+    if a.shape[0] == 0:
         return np.empty((0, 3), dtype=a.dtype)
-    leaves, _ = _leaf_voxels([a], [(lo, hi)], voxel_size)
+    leaves, _ = _leaf_voxels([a], voxel_size)
     return leaves[0].xyz.astype(a.dtype, copy=False)
 
 
@@ -509,7 +517,7 @@ def _merge(
 
 
 def _group_roots(
-    prepared: List[Tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]],
+    masks: List[np.ndarray],
     voxel_size: float,
     match_distance: float,
     min_matches: float,
@@ -519,17 +527,15 @@ def _group_roots(
 ) -> np.ndarray:
     """Root mask (local index) of every mask of one group; empty masks are their own root.
 
-    ``prepared``: ``_prepare`` output per mask, in frame order.
+    ``masks``: ``_prepare`` output per mask, in frame order.
     """
-    L = len(prepared)
+    L = len(masks)
     parent = np.arange(L, dtype=np.int64)
-    nonempty = [i for i, (_, lo, _) in enumerate(prepared) if lo is not None]
+    nonempty = [i for i, m in enumerate(masks) if m.shape[0] > 0]
     if not nonempty:
         return parent
     # Leaves are labelled with their position among the non-empty masks (frame order preserved).
-    leaves, nvox = _leaf_voxels(
-        [prepared[i][0] for i in nonempty], [prepared[i][1:] for i in nonempty], voxel_size
-    )
+    leaves, nvox = _leaf_voxels([masks[i] for i in nonempty], voxel_size)
     n = len(leaves)
     counters.leaf_voxels += sum(c.lab.shape[0] for c in leaves)
     if n == 1:
@@ -622,7 +628,13 @@ def disambiguate_group(
     prepared = [_prepare(p) for p in points]
     counters = _GroupCounters()
     roots = _group_roots(
-        prepared, voxel_size, match_distance, min_matches, multi_match, workers, counters
+        prepared,
+        voxel_size,
+        match_distance,
+        min_matches,
+        multi_match,
+        _num_threads(workers),
+        counters,
     )
     return _first_appearance_ids(roots) - 1
 
@@ -677,17 +689,21 @@ def disambiguate(
         order = np.argsort(inv, kind="stable")  # stable: keeps frame order inside a group
         members_per_group = np.split(order, np.flatnonzero(np.diff(inv[order])) + 1)
 
+    n_threads = _num_threads(workers)
+    pooled = n_threads > 1 and len(members_per_group) > 1
+    # With a pool the cores are busy with groups already: k-d queries then stay single-threaded.
+    query_workers = 1 if pooled else n_threads
+
     def run_group(members: np.ndarray):
         counters = _GroupCounters()
         prepared = [_prepare(points[i]) for i in members]
-        counters.empty = sum(1 for _, lo, _ in prepared if lo is None)
+        counters.empty = sum(1 for m in prepared if m.shape[0] == 0)
         local = _group_roots(
-            prepared, voxel_size, match_distance, min_matches, multi_match, workers, counters
+            prepared, voxel_size, match_distance, min_matches, multi_match, query_workers, counters
         )
         return local, counters
 
-    n_threads = _num_threads(workers)
-    if n_threads > 1 and len(members_per_group) > 1:
+    if pooled:
         # Groups are independent: run them on a thread pool (the k-d tree and numpy's large
         # array operations release the GIL).  Results are collected per group, so the output
         # does not depend on scheduling.  Big groups (by points) first, for load balance.

@@ -45,14 +45,18 @@ def evaluate_run(cmd) -> Dict:
 
     # ------------------------------------------------------------------ 2D on the test split
     pred_sem, pred_inst, gt_sem, gt_inst = [], [], [], []
-    for fr in render_frames(pipeline, "test", description="Evaluating"):
+    test_stems = [Path(p).stem for p in pipeline.datamanager.eval_dataset._dataparser_outputs.image_filenames]
+    has_2d = (gt / "instance").is_dir() and all((gt / "instance" / f"{s}.png").is_file() for s in test_stems)
+    for fr in (render_frames(pipeline, "test", cmd.min_accumulation, description="Evaluating") if has_2d else []):
         gi_path, gs_path = gt / "instance" / f"{fr.stem}.png", gt / "semantic" / f"{fr.stem}.png"
         h, w = fr.instance.shape
         gt_inst.append(label_io.fit_to_camera(label_io.read_label_map(gi_path, "GT instance map"), h, w, gi_path))
         gt_sem.append(label_io.fit_to_camera(label_io.read_label_map(gs_path, "GT semantic map"), h, w, gs_path))
         pred_inst.append(fr.instance)
         pred_sem.append(inst_class[fr.instance] if inst_class is not None else np.zeros_like(fr.instance))
-    if inst_class is not None:
+    if not has_2d:
+        results["2d"] = {"note": f"no GT 2D maps for the test frames in {gt / 'instance'}; 2D metrics skipped"}
+    elif inst_class is not None:
         pq = metrics.panoptic_quality_scene(pred_sem, pred_inst, gt_sem, gt_inst, thing_classes=thing_ids)
         conf = sum(metrics.confusion_matrix(p.ravel(), g.ravel(), num_classes) for p, g in zip(pred_sem, gt_sem))
         results["2d"] = {"frames": len(pred_inst), **{k: pq[k] for k in ("pq", "sq", "rq", "pq_things", "pq_stuff") if k in pq},
@@ -70,7 +74,7 @@ def evaluate_run(cmd) -> Dict:
         if len(gt_labels) != len(xyz):
             raise label_io.LabelDataError(f"{labels_path}: {len(gt_labels)} labels for {len(xyz)} points in {points}")
         transform, scale = dataparser_frame(pipeline)
-        proj = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance)
+        proj = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance, cmd.min_accumulation)
         ids, scores = instance_scores(proj["instance"], proj["confidence"])
         masks = [proj["instance"] == i for i in ids]
         ap = metrics.scannet_instance_ap(gt_labels, masks, scores, valid_class_ids=sorted(thing_ids))

@@ -258,6 +258,32 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
             "stuff_ids": list(stuff)}
 
 
+def vote_with_clip(pipeline, clip_model: str, clip_checkpoint: Path, classes_file: Optional[Path] = None,
+                   stuff_names: Optional[Sequence[str]] = None, threshold: float = 0.7,
+                   clip_config_file: Optional[Path] = None) -> Dict:
+    """'Cues3D (CLIP)' (paper Tab. 4-6): each mask of M̃ in each training view is scored against the class prompts
+    with CLIP; masks below ``threshold`` are dropped and the rest vote like semantic maps. Also stores the
+    per-instance multi-view CLIP features for open-vocabulary queries."""
+    from cues3d_ns import label_io, semantics
+    from cues3d_ns.clip_features import clip_votes, extract_mask_features, instance_embeddings
+    from cues3d_ns.query import load_clip_cached, training_images
+
+    root = label_io.data_root(Path(pipeline.datamanager.config.dataparser.data))
+    names = label_io.read_class_names(Path(classes_file) if classes_file else root / "classes.txt")
+    clip = load_clip_cached(clip_model, clip_checkpoint, str(pipeline.model.device), clip_config_file)
+    maps = pipeline.labels.all_maps()
+    features = extract_mask_features(clip, training_images(pipeline), maps)
+    num = pipeline.model.config.num_instances - 1
+    votes = clip_votes(None, maps, names, clip, num_instances=num, threshold=threshold, features=features)
+    inst_class = semantics.instance_classes(votes)
+    inst_score = semantics.instance_class_confidence(votes)
+    stuff = semantics.stuff_class_ids(names, stuff_names) if stuff_names is not None else semantics.stuff_class_ids(names)
+    pipeline.model.semantics.set(inst_class, inst_score, names, semantics.semantic_palette(len(names)), stuff)
+    pipeline.model.semantics.instance_embeddings = torch.from_numpy(instance_embeddings(features, num))
+    return {"votes": votes, "instance_class": inst_class, "instance_score": inst_score, "class_names": names,
+            "stuff_ids": list(stuff)}
+
+
 def save_vote_result(run_dir: Path, result: Dict) -> Path:
     """``RUN/semantic_votes.npz`` (V, classes, stuff) + a readable ``RUN/instance_classes.json``."""
     import json

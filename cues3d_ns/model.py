@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Type
 from unittest import mock
 
@@ -30,6 +31,7 @@ from cues3d_ns.instance_field import InstanceField
 from cues3d_ns.losses import hungarian_instance_loss, instance_cross_entropy
 from cues3d_ns.palette import instance_palette
 from cues3d_ns.semantic_state import SemanticState
+from cues3d_ns.viewer_controls import InstanceViewerControls
 
 PHASE_HUNGARIAN = 1
 PHASE_CROSS_ENTROPY = 3
@@ -91,6 +93,12 @@ class Cues3DModelConfig(NerfactoModelConfig):
     """Weight of the phase-3 instance cross-entropy."""
     output_instance_logits: bool = False
     """Also return the raw U-channel logits when rendering whole images (memory-heavy; training always uses them)."""
+    clip_model: str = "ViT-B-16"
+    """open_clip model name for text queries in the viewer (weights from --pipeline.model.clip-checkpoint)."""
+    clip_checkpoint: Optional[Path] = None
+    """Local CLIP weights file for the viewer's text query (never downloaded)."""
+    clip_config_file: Optional[Path] = None
+    """Optional open_clip model-config JSON for a custom CLIP architecture."""
 
 
 class Cues3DModel(NerfactoModel):
@@ -122,6 +130,8 @@ class Cues3DModel(NerfactoModel):
         self.register_buffer("instance_colors", torch.from_numpy(instance_palette(self.config.num_instances)), persistent=False)
         # Filled by multi-view semantic voting after training; empty (no semantic outputs) until then.
         self.semantics = SemanticState(self.config.num_instances)
+        # Viewer GUI (click-to-select, show-only-selected, text query); holds no parameters.
+        self.viewer_controls = InstanceViewerControls(self, query_fn=self.query_instances)
 
     def get_param_groups(self) -> Dict[str, List[torch.nn.Parameter]]:
         groups = super().get_param_groups()
@@ -155,7 +165,7 @@ class Cues3DModel(NerfactoModel):
         """Viewer-friendly float outputs from rendered logits (nerfstudio's viewer and ns-render reject integers)."""
         probs = torch.softmax(logits, dim=-1)
         confidence, ids = probs.max(dim=-1)
-        instance_rgb = self.instance_colors.to(ids.device)[ids]
+        instance_rgb = self.viewer_controls.highlight(self.instance_colors.to(ids.device)[ids], ids)
         out = {
             "instance_rgb": instance_rgb,
             "instance_overlay": 0.5 * rgb + 0.5 * instance_rgb,
@@ -164,8 +174,16 @@ class Cues3DModel(NerfactoModel):
             "instance_id": ids[..., None].float(),
         }
         if self.semantics.has_classes:
-            out.update(self.semantics.outputs(ids, self.instance_colors))
+            sem = self.semantics.outputs(ids, self.instance_colors)
+            sem["panoptic_rgb"] = self.viewer_controls.highlight(sem["panoptic_rgb"], ids)
+            out.update(sem)
         return out
+
+    def query_instances(self, text: str):
+        """Open-vocabulary instance query for the viewer: [(instance id, score)] best first (needs CLIP weights)."""
+        from cues3d_ns.query import rank_instances_for_model
+
+        return rank_instances_for_model(self, text)
 
     def get_outputs(self, ray_bundle: RayBundle):
         # Nerfacto.get_outputs, plus the instance head on the final samples (Nerfacto drops them in eval).

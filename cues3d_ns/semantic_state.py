@@ -24,6 +24,8 @@ class SemanticState(nn.Module):
         self.register_buffer("class_colors", torch.zeros(0, 3, dtype=torch.float32))
         self.register_buffer("class_is_stuff", torch.zeros(0, dtype=torch.bool))
         self.register_buffer("class_names_utf8", torch.zeros(0, dtype=torch.uint8))
+        # Per-instance multi-view CLIP features (K+1, D) for open-vocabulary queries; empty until computed.
+        self.register_buffer("instance_embeddings", torch.zeros(0, 0, dtype=torch.float32))
 
     @property
     def has_classes(self) -> bool:
@@ -57,12 +59,14 @@ class SemanticState(nn.Module):
         colors = self.class_colors.to(ids.device)
         semantic_rgb = colors[cls.clamp(max=colors.shape[0] - 1)]
         stuff = self.class_is_stuff.to(ids.device)[cls.clamp(max=colors.shape[0] - 1)]
-        # Things keep their instance colour; all pixels of a stuff class are one segment in its class colour.
+        # Things keep their instance colour; all pixels of a stuff class are one segment in its class colour;
+        # instances without a class are void (black), as in semantics.panoptic_map.
         panoptic_rgb = torch.where(stuff[..., None], semantic_rgb, instance_colors.to(ids.device)[ids])
+        panoptic_rgb = torch.where((cls == 0)[..., None], torch.zeros_like(panoptic_rgb), panoptic_rgb)
         return {"semantic_rgb": semantic_rgb, "panoptic_rgb": panoptic_rgb, "semantic_id": cls[..., None].float()}
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
-        for name in ("class_colors", "class_is_stuff", "class_names_utf8"):
+        for name in ("class_colors", "class_is_stuff", "class_names_utf8", "instance_embeddings"):
             key = prefix + name
             if key in state_dict and state_dict[key].shape != getattr(self, name).shape:
                 setattr(self, name, torch.empty_like(state_dict[key], device=getattr(self, name).device))

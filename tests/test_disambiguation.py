@@ -293,6 +293,14 @@ def test_matches_the_straightforward_reference():
     assert len(set(ours.tolist())) > len(set(gids.tolist()))  # something was split
 
 
+def test_many_huge_sparse_grids_fall_back_to_rows():
+    # 1400 two-point masks whose grids each hold ~3e15 cells: (mask, cell) sort keys would
+    # overflow int64 for the chunk, so the row path runs.  Identical masks: one object.
+    far = 1.5e5 * V
+    pts = [np.array([[0.01, 0.01, 0.01], [far, far, far]]) for _ in range(1400)]
+    assert set(disambiguate(pts, np.zeros(1400, dtype=int)).tolist()) == {1}
+
+
 def test_huge_extent_falls_back_to_compact_voxel_keys():
     # 1e9 voxels per axis: packed keys would overflow int64, the compact path must take over.
     rng = np.random.default_rng(12)
@@ -317,15 +325,18 @@ def test_voxel_downsample_means_and_dtype():
     np.testing.assert_allclose(out, [[0.02, 0.02, 0.02], [0.26, 0.01, 0.01]])
     out32 = voxel_downsample(p.astype(np.float32), 0.05)
     assert out32.dtype == np.float32 and out32.shape == (2, 3)
-    assert voxel_downsample(np.zeros((0, 3), dtype=np.float32), 0.05).shape == (0, 3)
+    empty = voxel_downsample(np.zeros((0, 3), dtype=np.float32), 0.05)
+    assert empty.shape == (0, 3) and empty.dtype == np.float32
 
 
-@pytest.mark.parametrize("outlier", [False, True])  # dense counting / sorting path
+# Far outliers make the mask's bounding grid sparse (sorting path) or astronomically large
+# (row path); the plain cloud takes the dense counting path.
+@pytest.mark.parametrize("outlier", [None, 100.0, 1e12])
 def test_voxel_downsample_matches_naive(outlier):
     rng = np.random.default_rng(13)
     q = rng.uniform(-1, 1, size=(5000, 3))
-    if outlier:
-        q = np.vstack([q, [[100.0, 100.0, 100.0]]])
+    if outlier is not None:
+        q = np.vstack([q, [[outlier, -outlier, outlier]]])
     d = voxel_downsample(q, 0.1)
     keys, inv = np.unique(np.floor(q / 0.1), axis=0, return_inverse=True)
     inv = inv.reshape(-1)

@@ -134,3 +134,101 @@ def test_bad_mask_fails_before_training_with_file_named(scene, tmp_path):
     assert f"{target}: instance mask has 3 channels (RGB)" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not list((tmp_path / "runs").rglob("*.ckpt"))
+
+
+# ---------------------------------------------------------------------- after training: semantics, outputs, eval
+def test_semantic_voting_after_training_is_in_checkpoint(trained, scene):
+    run_dir, log = trained
+    import json
+
+    table = json.loads((run_dir / "instance_classes.json").read_text())
+    assert table and all({"instance", "class", "votes", "confidence"} <= set(row) for row in table)
+    import cues3d_ns  # noqa: F401
+
+    state = torch.load(run_dir / "nerfstudio_models" / "step-000000007.ckpt", map_location="cpu")["pipeline"]
+    assert state["_model.semantics.class_colors"].shape[0] == len((scene / "classes.txt").read_text().splitlines())
+    assert int((state["_model.semantics.instance_class"] > 0).sum()) > 0
+
+
+def test_ns_render_semantic_and_panoptic(trained, tmp_path):
+    run_dir, _ = trained
+    out = tmp_path / "renders"
+    run([BIN / "ns-render", "dataset", "--load-config", run_dir / "config.yml", "--output-path", out, "--split", "test",
+         "--rendered-output-names", "semantic_rgb", "panoptic_rgb", "instance_overlay"])
+    for name in ("semantic_rgb", "panoptic_rgb", "instance_overlay"):
+        assert len(list(out.rglob(f"{name}/*.jpg"))) == 2, name  # ns-render writes JPEG by default
+
+
+def test_render_labels_export_and_eval(trained, scene, tmp_path):
+    run_dir, _ = trained
+    cfg = run_dir / "config.yml"
+    labels = tmp_path / "labels"
+    run([BIN / "cues3d", "render-labels", "--load-config", cfg, "--split", "test", "--output", labels])
+    inst = sorted((labels / "instance").glob("*.png"))
+    assert len(inst) == 2
+    m = cv2.imread(str(inst[0]), cv2.IMREAD_UNCHANGED)
+    assert m.dtype == np.uint16 and m.shape == (48, 64)
+    assert len(list((labels / "semantic").glob("*.png"))) == 2 and len(list((labels / "instance_color").glob("*.png"))) == 2
+
+    from cues3d_ns.export import read_ply
+
+    fused = tmp_path / "fused.ply"
+    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", fused, "--voxel-size", "0.1"])
+    v = read_ply(fused)
+    assert {"x", "y", "z", "red", "instance", "semantic"} <= set(v) and len(v["x"]) > 100
+    assert np.isfinite(np.stack([v["x"], v["y"], v["z"]], 1)).all()  # frame round trip: tests/test_export.py
+
+    projected = tmp_path / "gt_points.npz"
+    # An 8-step model has no reliable surface yet: accept every rendered pixel (occlusion is tested in test_export.py).
+    loose = ["--min-accumulation", "0.0", "--depth-tolerance", "1000"]
+    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", projected, "--points", scene / "gt" / "points.ply", *loose])
+    z = np.load(projected)
+    assert len(z["instance"]) == len(read_ply(scene / "gt" / "points.ply")["x"])
+    assert len(z["instance_ids"]) == len(z["instance_scores"]) > 0
+    assert ((z["instance_scores"] >= 0) & (z["instance_scores"] <= 1)).all()
+
+    bench = tmp_path / "scannet"
+    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", bench, "--points", scene / "gt" / "points.ply",
+         "--format", "scannet", "--scene-name", "synth0", *loose])
+    assert (bench / "synth0.txt").read_text().startswith("pred_mask/synth0_000.txt")
+
+    out_json = tmp_path / "eval.json"
+    proc = run([BIN / "cues3d", "eval", "--load-config", cfg, "--gt", scene / "gt", "--output", out_json, *loose])
+    import json
+
+    res = json.loads(out_json.read_text())
+    for key in ("ap", "ap50", "ap25"):
+        assert 0.0 <= res["3d"][key] <= 1.0
+    for key in ("pq", "miou", "macc"):
+        assert 0.0 <= res["2d"][key] <= 1.0
+    assert {"ari_before", "ari_after", "nmi_before", "nmi_after"} <= set(res["grouping"])
+    assert "Cues3D evaluation" in proc.stdout
+
+
+def test_clip_vote_and_query_with_random_weights(trained, tmp_path):
+    """'Cues3D (CLIP)' voting and the text query through the CLI, with a tiny randomly initialised CLIP from a file."""
+    import json
+
+    open_clip = pytest.importorskip("open_clip")
+    run_dir, _ = trained
+    copy = tmp_path / "run"
+    shutil.copytree(run_dir, copy)  # vote/query update the checkpoint; keep the shared fixture untouched
+    cfg_file = tmp_path / "tiny-clip.json"
+    cfg_file.write_text(json.dumps({
+        "embed_dim": 32,
+        "vision_cfg": {"image_size": 32, "layers": 1, "width": 32, "head_width": 16, "patch_size": 16},
+        "text_cfg": {"context_length": 16, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
+    }))
+    open_clip.add_model_config(cfg_file)
+    torch.manual_seed(0)
+    ckpt = tmp_path / "tiny_clip.pt"
+    torch.save(open_clip.create_model("tiny-clip").state_dict(), ckpt)
+    clip_args = ["--clip-model", "tiny-clip", "--clip-config-file", cfg_file, "--clip-checkpoint", ckpt]
+    proc = run([BIN / "cues3d", "vote", "--load-config", copy / "config.yml", *clip_args, "--clip-threshold", "0.0"])
+    assert "Labelled" in proc.stdout
+    proc = run([BIN / "cues3d", "query", "--load-config", copy / "config.yml", "--text", "a chair", *clip_args,
+                "--output", tmp_path / "q.png"])
+    assert re.search(r"1\. instance +\d+ +score", proc.stdout)
+    assert cv2.imread(str(tmp_path / "q.png")) is not None
+    missing = run([BIN / "cues3d", "query", "--load-config", copy / "config.yml", "--text", "a chair"], check=False)
+    assert missing.returncode != 0 and "local file" in (missing.stdout + missing.stderr)
