@@ -109,6 +109,17 @@ class Demo:
         report = {"scene": str(scene), "run": str(run_dir), "synth_seconds": round(t_synth, 1),
                   "train_seconds": round(t_train, 1), "iterations": config.max_num_iterations,
                   "seconds_per_iteration": round(t_train / config.max_num_iterations, 3)}
+        # Export the labelled point cloud and evaluate (each training view is rendered once for both).
+        from cues3d_ns.evaluation import evaluate_run
+        from cues3d_ns.inference import enable_render_cache, load_pipeline
+
+        t2 = time.perf_counter()
+        _, pipeline, _ = load_pipeline(run_dir / "config.yml", test_mode="test")
+        enable_render_cache(pipeline)
+        export_points(Export(load_config=run_dir / "config.yml", output=run_dir / "labelled_points.ply"), pipeline)
+        results = evaluate_run(Eval(load_config=run_dir / "config.yml", gt=scene / "gt"), pipeline)
+        report.update({"export": str(run_dir / "labelled_points.ply"), "eval_seconds": round(time.perf_counter() - t2, 1),
+                       "eval": {k: results.get(k) for k in ("2d", "3d", "grouping")}})
         summary = run_dir / "phase2_summary.json"
         if summary.exists():
             report["phase2"] = json.loads(summary.read_text())
@@ -353,14 +364,15 @@ class Eval:
         evaluate_run(self)
 
 
-def export_points(cmd: Export) -> None:
+def export_points(cmd: Export, pipeline=None) -> None:
     import numpy as np
 
     from cues3d_ns import export as ex
     from cues3d_ns.inference import (dataparser_frame, fused_surface_points, instance_scores, load_pipeline,
                                      project_labels, to_input_frame, to_model_frame)
 
-    _, pipeline, _ = load_pipeline(cmd.load_config, test_mode="inference")
+    if pipeline is None:
+        _, pipeline, _ = load_pipeline(cmd.load_config, test_mode="inference")
     transform, scale = dataparser_frame(pipeline)
     if cmd.points is not None:
         vertices = ex.read_ply(cmd.points)

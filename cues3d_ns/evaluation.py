@@ -28,7 +28,7 @@ def read_gt_classes(gt: Path) -> List[Dict]:
     return json.loads(path.read_text())
 
 
-def evaluate_run(cmd) -> Dict:
+def evaluate_run(cmd, pipeline=None) -> Dict:
     from cues3d_ns.export import read_ply
     from cues3d_ns.inference import (dataparser_frame, instance_scores, load_pipeline, project_labels, render_frames,
                                      run_dir_of, to_model_frame)
@@ -38,7 +38,10 @@ def evaluate_run(cmd) -> Dict:
     num_classes = max(c["id"] for c in classes) + 1
     stuff_ids = {c["id"] for c in classes if c.get("stuff")}
     thing_ids = {c["id"] for c in classes if c["id"] != 0 and not c.get("stuff")}
-    _, pipeline, step = load_pipeline(cmd.load_config, test_mode="test")
+    if pipeline is None:
+        _, pipeline, step = load_pipeline(cmd.load_config, test_mode="test")
+    else:
+        step = int(pipeline.model.step) if hasattr(pipeline.model, "step") else -1
     sem_state = pipeline.model.semantics
     inst_class = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else None
     results: Dict = {"step": step, "config": str(cmd.load_config), "gt": str(gt)}

@@ -63,6 +63,12 @@ class FrameRender:
     rgb: np.ndarray  # (H, W, 3) float32 rendered colour
 
 
+def enable_render_cache(pipeline) -> None:
+    """Keep rendered frames in memory so several commands in one process (``cues3d demo``) render each view
+    once. Only for small scenes: a 640x480 frame holds ~12 MB of renders."""
+    pipeline._cues3d_render_cache = {}
+
+
 @torch.no_grad()
 def render_frames(pipeline, split: Literal["train", "test"] = "test", min_accumulation: float = 0.5,
                   description: str = "Rendering") -> Iterator[FrameRender]:
@@ -71,6 +77,21 @@ def render_frames(pipeline, split: Literal["train", "test"] = "test", min_accumu
     Training frames use the camera optimizer's refined poses (what the model was trained with); held-out frames
     use their given poses, as nerfstudio's own evaluation does.
     """
+    cache = getattr(pipeline, "_cues3d_render_cache", None)
+    if cache is not None:
+        if split not in cache:
+            cache[split] = list(_render_frames(pipeline, split, description))
+        for fr in cache[split]:
+            inst = fr.instance.copy()
+            inst[fr.accumulation < min_accumulation] = 0
+            yield FrameRender(fr.index, fr.stem, inst, fr.confidence, fr.depth, fr.accumulation, fr.points, fr.rgb)
+        return
+    for fr in _render_frames(pipeline, split, description):
+        fr.instance[fr.accumulation < min_accumulation] = 0
+        yield fr
+
+
+def _render_frames(pipeline, split, description) -> Iterator[FrameRender]:
     model = pipeline.model
     dataset, outputs = split_dataset(pipeline, split)
     cameras = dataset.cameras
@@ -82,7 +103,6 @@ def render_frames(pipeline, split: Literal["train", "test"] = "test", min_accumu
             out = model.render_depth_and_instances(camera)
             acc = out["accumulation"].numpy()
             inst = out["instance_id"].numpy().astype(np.int32)
-            inst[acc < min_accumulation] = 0
             yield FrameRender(i, stems[i], inst, out["instance_confidence"].numpy(), out["depth"].numpy(), acc,
                               out["points"].numpy(), out["rgb"].numpy())
             progress.advance(task)

@@ -77,9 +77,9 @@ class MaskSet:
             rendered_ids: (H, W) rendered instance argmax.
             points: (H, W, 3) back-projected surface point of every pixel.
             valid: optional (H, W) bool of pixels with a usable depth (e.g. enough opacity).
-            voxel_size: if given, keep one point per occupied voxel per mask already here, which bounds memory for
-                hundreds of 640x480 views; ``disambiguate`` voxelizes with the same grid, so this is lossless for
-                voxel-centre representatives.
+            voxel_size: if given, keep one point (the voxel mean) per occupied voxel per mask already here, which
+                bounds memory for hundreds of 640x480 views. ``disambiguate`` voxelizes with the same grid, so the
+                occupied voxels are identical; only its count-weighted means become unweighted means of these.
         """
         from cues3d_ns.disambiguation import voxel_downsample  # local: keep this module importable alone
 

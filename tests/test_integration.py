@@ -232,3 +232,35 @@ def test_clip_vote_and_query_with_random_weights(trained, tmp_path):
     assert cv2.imread(str(tmp_path / "q.png")) is not None
     missing = run([BIN / "cues3d", "query", "--load-config", copy / "config.yml", "--text", "a chair"], check=False)
     assert missing.returncode != 0 and "local file" in (missing.stdout + missing.stderr)
+
+
+def test_viewer_outputs_and_click_selection(trained):
+    """In-process, like ns-viewer: every output is a float image the viewer accepts (1 or 3 channels), and a
+    click through a pixel selects the instance rendered at that pixel and highlights it."""
+    from nerfstudio.viewer.viewer_elements import ViewerClick
+
+    from cues3d_ns.inference import load_pipeline
+
+    run_dir, _ = trained
+    _, pipeline, _ = load_pipeline(run_dir / "config.yml", test_mode="inference")
+    model = pipeline.model
+    camera = pipeline.datamanager.train_dataset.cameras[0:1]
+    outputs = model.get_outputs_for_camera(camera)
+    assert "instance_logits" not in outputs  # 200 channels are not sent to the viewer by default
+    for name in ("instance_rgb", "instance_overlay", "instance_accumulation", "instance_id", "semantic_rgb", "panoptic_rgb"):
+        out = outputs[name]
+        assert out.dtype == torch.float32 and out.shape[:2] == (48, 64) and out.shape[2] in (1, 3), name
+    rays = camera.generate_rays(camera_indices=0, keep_shape=True)
+    v, u = 20, 30
+    expected = int(outputs["instance_id"][v, u, 0])
+    click = ViewerClick(origin=tuple(rays.origins[v, u].tolist()), direction=tuple(rays.directions[v, u].tolist()),
+                        screen_pos=(u / 64, v / 48))
+    model.viewer_controls.on_click(click)
+    assert model.viewer_controls.selected == ([expected] if expected > 0 else [])
+    assert model.viewer_controls.selected_text.value.startswith(f"#{expected}")
+    if expected > 0:
+        highlighted = model.get_outputs_for_camera(camera)["instance_rgb"]
+        ids = outputs["instance_id"][..., 0].long()
+        others = ids != expected
+        assert torch.allclose(highlighted[~others], outputs["instance_rgb"][~others])
+        assert torch.allclose(highlighted[others], outputs["instance_rgb"][others] * 0.2)

@@ -60,3 +60,24 @@ def test_ns_train_help_documents_cues3d_options():
     }.items():
         assert flag in text, flag
         assert words in text, words
+
+
+def test_presets_match_configs_readme():
+    """configs/README.md documents these numbers; keep them true."""
+    methods, _ = discover_methods()
+    paper, tiny = methods["cues3d"], methods["cues3d-tiny"]
+    assert (paper.pipeline.datamanager.train_num_rays_per_batch, tiny.pipeline.datamanager.train_num_rays_per_batch) == (4096, 1024)
+    assert (tiny.max_num_iterations, tiny.pipeline.phase_switch_step) == (1500, 1000)
+    pm, tm = paper.pipeline.model, tiny.pipeline.model
+    assert (pm.num_levels, pm.log2_hashmap_size, pm.max_res) == (16, 19, 2048)
+    assert (tm.num_levels, tm.log2_hashmap_size, tm.max_res) == (8, 17, 512)
+    assert (tm.hidden_dim, tm.hidden_dim_color) == (32, 32)
+    assert (tuple(pm.num_proposal_samples_per_ray), pm.num_nerf_samples_per_ray) == ((256, 96), 48)
+    assert (tuple(tm.num_proposal_samples_per_ray), tm.num_nerf_samples_per_ray) == ((64, 32), 24)
+    assert (pm.instance_num_levels, pm.instance_log2_hashmap_size, pm.instance_max_res) == (16, 19, 1024)
+    assert (tm.instance_num_levels, tm.instance_log2_hashmap_size, tm.instance_max_res) == (8, 16, 256)
+    assert (tm.instance_hidden_layers, tm.instance_layer_width, tm.num_instances) == (4, 256, 200)
+    assert tm.instance_samples_per_ray == 8
+    assert (paper.vis, tiny.vis) == ("viewer", "tensorboard")
+    text = (Path(__file__).parents[1] / "configs" / "README.md").read_text()
+    assert "| iterations / phase switch | 30,000 / 20,000 | 1,500 / 1,000" in text
