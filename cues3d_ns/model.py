@@ -281,7 +281,7 @@ class Cues3DModel(NerfactoModel):
         camera.metadata = {"cam_idx": index}
         c2w = self.camera_optimizer.apply_to_camera(camera.to(self.device))
         return Cameras(
-            camera_to_worlds=c2w.to(camera.device),
+            camera_to_worlds=c2w.detach().to(camera.device),
             fx=camera.fx,
             fy=camera.fy,
             cx=camera.cx,
