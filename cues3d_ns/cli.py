@@ -119,7 +119,7 @@ class Demo:
         export_points(Export(load_config=run_dir / "config.yml", output=run_dir / "labelled_points.ply"), pipeline)
         results = evaluate_run(Eval(load_config=run_dir / "config.yml", gt=scene / "gt"), pipeline)
         report.update({"export": str(run_dir / "labelled_points.ply"), "eval_seconds": round(time.perf_counter() - t2, 1),
-                       "eval": {k: results.get(k) for k in ("2d", "3d", "grouping")}})
+                       "eval": {k: results.get(k) for k in ("2d", "2d_input_semantics", "3d", "grouping")}})
         summary = run_dir / "phase2_summary.json"
         if summary.exists():
             report["phase2"] = json.loads(summary.read_text())
@@ -332,6 +332,11 @@ class Export:
     """Scene name for the ScanNet layout (default: the scene folder's name)."""
     min_accumulation: float = 0.5
     """Pixels with less rendered opacity carry no label (no surface there)."""
+    crop_margin: float = 2.0
+    """Fused points only: keep points within this many metres of the box spanned by the training cameras (drops
+    floaters and far background; a room's surfaces lie within a few metres of the camera path). Negative = keep all."""
+    color_by: Literal["rgb", "instance", "semantic"] = "rgb"
+    """Vertex colours of the PLY: the scene's colour, or a fixed colour per instance / per class (for viewing)."""
 
     def main(self) -> None:
         export_points(self)
@@ -385,6 +390,13 @@ def export_points(cmd: Export, pipeline=None) -> None:
         fused = fused_surface_points(pipeline, cmd.voxel_size, cmd.min_accumulation)
         xyz = to_input_frame(fused["points"], transform, scale)
         rgb, instance, confidence = fused["rgb"], fused["instance"], fused["confidence"]
+        if cmd.crop_margin >= 0:
+            centres = pipeline.datamanager.train_dataset.cameras.camera_to_worlds[:, :3, 3].cpu().numpy()
+            centres = to_input_frame(centres, transform, scale)
+            m = cmd.crop_margin * pipeline.config.metres_per_unit ** -1
+            keep = np.all((xyz >= centres.min(0) - m) & (xyz <= centres.max(0) + m), axis=1)
+            CONSOLE.print(f"Cropped to the camera box ± {cmd.crop_margin} m: kept {keep.sum()} of {len(xyz)} points")
+            xyz, rgb, instance, confidence = xyz[keep], rgb[keep], instance[keep], confidence[keep]
     sem_state = pipeline.model.semantics
     inst_class = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else np.zeros(pipeline.model.config.num_instances, np.int64)
     semantic = inst_class[instance]
@@ -394,6 +406,12 @@ def export_points(cmd: Export, pipeline=None) -> None:
         path = ex.write_scannet_predictions(cmd.output, scene, instance, ids, scores, inst_class[ids])
         CONSOLE.print(f"Wrote {len(ids)} instance masks over {len(xyz)} points: {path}")
         return
+    if cmd.color_by == "instance":
+        from cues3d_ns.palette import colorize_ids
+
+        rgb = colorize_ids(instance, pipeline.model.config.num_instances)
+    elif cmd.color_by == "semantic" and sem_state.has_classes:
+        rgb = (sem_state.class_colors.cpu().numpy()[semantic] * 255).astype(np.uint8)
     ex.write_labelled_points(cmd.output, xyz, rgb, instance, semantic, ids, scores, inst_class[ids],
                              sem_state.class_names or None)
     CONSOLE.print(f"Wrote {len(xyz)} points, {len(ids)} instances: {cmd.output}")

@@ -67,6 +67,18 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
     else:
         results["2d"] = {"frames": len(pred_inst), "note": "no semantic votes in this run: PQ/mIoU need classes"}
 
+    # The user's own 2D semantic maps of the same held-out frames, scored the same way: what multi-view voting
+    # must beat (paper: voting across views avoids single-view inconsistency).
+    if has_2d:
+        data = Path(pipeline.datamanager.config.dataparser.data)
+        sem_paths = label_io.resolve_label_paths(data, pipeline.datamanager.eval_dataset._dataparser_outputs.image_filenames,
+                                                 label_io.SEMANTIC_KEY, label_io.SEMANTIC_DIR)
+        if all(p.is_file() for p in sem_paths):
+            conf_in = sum(metrics.confusion_matrix(
+                label_io.fit_to_camera(label_io.read_label_map(p, "semantic map"), *g.shape, p).ravel().astype(np.int64),
+                g.ravel().astype(np.int64), num_classes) for p, g in zip(sem_paths, gt_sem))
+            results["2d_input_semantics"] = {k: v for k, v in metrics.semantic_scores(conf_in).items() if k in ("miou", "macc")}
+
     # ------------------------------------------------------------------ 3D on the GT point cloud
     points = cmd.points or gt / "points.ply"
     labels_path = cmd.gt_labels or gt / "points_labels.txt"
@@ -110,7 +122,7 @@ def print_table(results: Dict) -> None:
     table = Table(title="Cues3D evaluation")
     table.add_column("metric")
     table.add_column("value", justify="right")
-    for section in ("2d", "3d", "grouping"):
+    for section in ("2d", "2d_input_semantics", "3d", "grouping"):
         for key, value in results.get(section, {}).items():
             if isinstance(value, (int, float)) and not isinstance(value, bool):
                 shown = f"{100 * value:.1f}" if isinstance(value, float) and key not in ("frames",) else str(value)

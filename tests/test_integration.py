@@ -173,10 +173,13 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     from cues3d_ns.export import read_ply
 
     fused = tmp_path / "fused.ply"
-    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", fused, "--voxel-size", "0.1"])
+    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", fused, "--voxel-size", "0.1", "--color-by", "instance"])
     v = read_ply(fused)
     assert {"x", "y", "z", "red", "instance", "semantic"} <= set(v) and len(v["x"]) > 100
     assert np.isfinite(np.stack([v["x"], v["y"], v["z"]], 1)).all()  # frame round trip: tests/test_export.py
+    from cues3d_ns.palette import colorize_ids
+
+    assert np.array_equal(np.stack([v["red"], v["green"], v["blue"]], 1), colorize_ids(v["instance"], 200))
 
     projected = tmp_path / "gt_points.npz"
     # An 8-step model has no reliable surface yet: accept every rendered pixel (occlusion is tested in test_export.py).
@@ -202,6 +205,7 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     for key in ("pq", "miou", "macc"):
         assert 0.0 <= res["2d"][key] <= 1.0
     assert {"ari_before", "ari_after", "nmi_before", "nmi_after"} <= set(res["grouping"])
+    assert 0.0 <= res["2d_input_semantics"]["miou"] <= 1.0  # the noisy single-view input maps, same frames
     assert "Cues3D evaluation" in proc.stdout
 
 
