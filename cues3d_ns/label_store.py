@@ -19,6 +19,15 @@ import torch
 from torch import Tensor, nn
 
 
+def resize_buffers_for_load(module: nn.Module, state_dict, prefix: str, names: Sequence[str]) -> None:
+    """Give data-sized buffers the checkpoint's shapes before loading, instead of failing with a size mismatch
+    (a module built without the data, e.g. for ns-viewer, starts with empty buffers)."""
+    for name in names:
+        key = prefix + name
+        if key in state_dict and state_dict[key].shape != getattr(module, name).shape:
+            setattr(module, name, torch.empty_like(state_dict[key], device=getattr(module, name).device))
+
+
 class LabelStore(nn.Module):
     """Per-image integer label maps + the training phase, saved with the pipeline."""
 
@@ -69,10 +78,6 @@ class LabelStore(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
-        # Buffers are sized by the data; a store built empty (e.g. ns-viewer, which reads no masks) takes the
-        # checkpoint's shapes instead of failing with a size mismatch.
-        for name in ("labels", "offsets", "heights", "widths"):
-            key = prefix + name
-            if key in state_dict and state_dict[key].shape != getattr(self, name).shape:
-                setattr(self, name, torch.empty_like(state_dict[key], device=getattr(self, name).device))
+        # Buffers are sized by the data; ns-viewer builds the store without reading any mask.
+        resize_buffers_for_load(self, state_dict, prefix, ("labels", "offsets", "heights", "widths"))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)

@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from cues3d_ns.label_store import resize_buffers_for_load
+
 
 class SemanticState(nn.Module):
     """``instance_class[u]`` = class of global instance u (0 = unlabeled); class colours, stuff flags, names."""
@@ -66,8 +68,6 @@ class SemanticState(nn.Module):
         return {"semantic_rgb": semantic_rgb, "panoptic_rgb": panoptic_rgb, "semantic_id": cls[..., None].float()}
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
-        for name in ("class_colors", "class_is_stuff", "class_names_utf8", "instance_embeddings"):
-            key = prefix + name
-            if key in state_dict and state_dict[key].shape != getattr(self, name).shape:
-                setattr(self, name, torch.empty_like(state_dict[key], device=getattr(self, name).device))
+        resize_buffers_for_load(self, state_dict, prefix,
+                                ("class_colors", "class_is_stuff", "class_names_utf8", "instance_embeddings"))
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)

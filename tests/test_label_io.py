@@ -107,3 +107,16 @@ def test_label_store_lookup_and_checkpoint_roundtrip():
     fresh.load_state_dict(store.state_dict())
     assert int(fresh.phase) == 3
     assert np.array_equal(fresh.get_map(1).numpy(), b)
+
+
+def test_semantic_state_loads_into_an_empty_model():
+    from cues3d_ns.semantic_state import SemanticState
+
+    a = SemanticState(10)
+    a.set(np.arange(10) % 3, np.linspace(0, 1, 10), ["unlabeled", "wall", "chair"], np.eye(3), [1])
+    b = SemanticState(10)  # as built by ns-viewer before the checkpoint is loaded
+    b.load_state_dict(a.state_dict())
+    assert b.class_names == ["unlabeled", "wall", "chair"] and b.class_is_stuff.tolist() == [False, True, False]
+    out = b.outputs(torch.tensor([[1, 2], [0, 4]]), torch.rand(10, 3))
+    assert out["semantic_id"][..., 0].tolist() == [[1, 2], [0, 1]]
+    assert torch.equal(out["panoptic_rgb"][0, 0], out["semantic_rgb"][0, 0])  # instance 1 has class 1 = wall: stuff takes its class colour
