@@ -173,7 +173,9 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     from cues3d_ns.export import read_ply
 
     fused = tmp_path / "fused.ply"
-    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", fused, "--voxel-size", "0.1", "--color-by", "instance"])
+    # --crop-margin -1: an 8-step model's surfaces are mostly floaters outside the camera box.
+    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", fused, "--voxel-size", "0.1", "--color-by", "instance",
+         "--crop-margin", "-1", "--min-accumulation", "0.0"])
     v = read_ply(fused)
     assert {"x", "y", "z", "red", "instance", "semantic"} <= set(v) and len(v["x"]) > 100
     assert np.isfinite(np.stack([v["x"], v["y"], v["z"]], 1)).all()  # frame round trip: tests/test_export.py
