@@ -182,23 +182,11 @@ def read_ply_vertices(path: Path) -> Dict[str, np.ndarray]:
 
 def write_ply_points(path: Path, xyz: np.ndarray, rgb: Optional[np.ndarray] = None) -> None:
     """Binary little-endian PLY of points: float x, y, z; uchar red, green, blue (grey when ``rgb`` is None)."""
+    from cues3d_ns.export import write_ply
+
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
-    if rgb is None:
-        rgb = np.full((len(xyz), 3), 128, dtype=np.uint8)
-    rgb = np.asarray(rgb).reshape(-1, 3).astype(np.uint8)
-    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    v = np.empty(len(xyz), dtype=dt)
-    v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    v["red"], v["green"], v["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment cues3d_ns.datasets GT vertices\n"
-        f"element vertex {len(v)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    )
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(v.tobytes())
+    rgb = np.full((len(xyz), 3), 128, dtype=np.uint8) if rgb is None else np.asarray(rgb).reshape(-1, 3).astype(np.uint8)
+    write_ply(path, {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2]})
 
 
 def _vertex_xyz_rgb(v: Dict[str, np.ndarray]) -> Tuple[np.ndarray, Optional[np.ndarray]]:

@@ -12,11 +12,6 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
-    "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
-    "double": "f8", "float64": "f8",
-}
 _NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float",
                  "f8": "double"}
 
@@ -44,37 +39,14 @@ def write_ply(path: Path, properties: Dict[str, np.ndarray]) -> None:
 
 
 def read_ply(path: Path) -> Dict[str, np.ndarray]:
-    """Vertex properties of a PLY file (ascii or binary little/big endian) as a dict of arrays."""
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise ValueError(f"{path}: not a PLY file")
-        fmt, props, count, in_vertex = None, [], 0, False
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: truncated PLY header")
-            words = line.decode("ascii", "replace").split()
-            if not words:
-                continue
-            if words[0] == "format":
-                fmt = words[1]
-            elif words[0] == "element":
-                in_vertex = words[1] == "vertex"
-                if in_vertex:
-                    count = int(words[2])
-            elif words[0] == "property" and in_vertex:
-                if words[1] == "list":
-                    raise ValueError(f"{path}: list properties on vertices are not supported")
-                props.append((words[2], _PLY_TYPES[words[1]]))
-            elif words[0] == "end_header":
-                break
-        if fmt == "ascii":
-            table = np.loadtxt(f, max_rows=count, ndmin=2)
-            return {name: table[:, k].astype(t) for k, (name, t) in enumerate(props)}
-        order = "<" if fmt == "binary_little_endian" else ">"
-        dtype = np.dtype([(name, order + t) for name, t in props])
-        data = np.frombuffer(f.read(dtype.itemsize * count), dtype=dtype, count=count)
-        return {name: data[name].astype(data[name].dtype.newbyteorder("=")) for name, _ in props}
+    """Vertex properties of a PLY file (ascii or binary little/big endian) as a dict of arrays; faces ignored.
+
+    One reader for the whole package: it is :func:`cues3d_ns.datasets.read_ply_vertices` (raises a ValueError
+    subclass naming the file on malformed input).
+    """
+    from cues3d_ns.datasets import read_ply_vertices
+
+    return read_ply_vertices(path)
 
 
 def ply_points(path: Path) -> np.ndarray:

@@ -955,23 +955,10 @@ def sample_surface_points(scene: Scene, rng: np.random.Generator, density: float
 
 
 def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, instance: np.ndarray, semantic: np.ndarray) -> None:
-    """Binary little-endian PLY: float x,y,z; uchar red,green,blue; int instance, semantic."""
-    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
-                   ("instance", "<i4"), ("semantic", "<i4")])
-    v = np.empty(len(xyz), dtype=dt)
-    v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    v["red"], v["green"], v["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    v["instance"], v["semantic"] = instance, semantic
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment cues3d_ns.synth GT surface points\n"
-        f"element vertex {len(v)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-        "property int instance\nproperty int semantic\nend_header\n"
-    )
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(v.tobytes())
+    """Binary little-endian PLY: float x,y,z; uchar red,green,blue; int instance, semantic (the export format)."""
+    from cues3d_ns.export import write_labelled_points
+
+    write_labelled_points(path, np.asarray(xyz), np.asarray(rgb, dtype=np.uint8), np.asarray(instance), np.asarray(semantic))
 
 
 # --------------------------------------------------------------------------------------------------------------
