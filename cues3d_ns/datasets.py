@@ -806,6 +806,10 @@ def convert_replica(
       Intrinsics from ``hfov`` (90°): fx = fy = W / 2 / tan(hfov / 2), cx = (W - 1) / 2, cy = (H - 1) / 2,
       unless given. The class ids in the PNGs are renumbered to 1..C in increasing source-id order; names come from
       ``semantic_info`` (Replica's ``info_semantic.json``) or are ``class_<id>``.
+
+    ``cx``/``cy`` (given or default) are in the renderers' pixel-index convention (pixel i's centre at i); the
+    transforms.json gets ``cx + 0.5``, ``cy + 0.5`` (nerfstudio's convention, pixel i's centre at i + 0.5), so a
+    centred camera has its principal point at exactly W / 2, H / 2.
     """
     src, dst = Path(src), Path(dst)
     size = (int(size[0]), int(size[1]))
@@ -829,6 +833,10 @@ def convert_replica(
              cx if cx is not None else (W - 1) / 2.0, cy if cy is not None else (H - 1) / 2.0)
     if not images:
         raise DatasetError(f"{root}: no images")
+    # Both renderers (and their configs, e.g. NICE-SLAM's cx: 599.5 for W = 1200) put pixel i's centre at
+    # coordinate i, so a centred principal point is (W - 1) / 2. nerfstudio, like COLMAP, puts pixel i's centre at
+    # i + 0.5 (rays through u + 0.5): shift by half a pixel, or every ray is off by 0.5 px.
+    K = (K[0], K[1], K[2] + 0.5, K[3] + 0.5)
     actual = _image_size(images[0])
     if actual != (W, H):
         raise DatasetError(f"{images[0]}: image is {actual[0]}x{actual[1]} but the intrinsics are for {W}x{H}; "
@@ -1142,9 +1150,9 @@ class ConvertReplica:
     fy: Optional[float] = None
     """Focal length y in source pixels (default: as fx)."""
     cx: Optional[float] = None
-    """Principal point x (default: 599.5 NICE-SLAM; (W-1)/2 Semantic-NeRF)."""
+    """Principal point x, pixel i's centre at i as in the renderers' configs (default: 599.5 NICE-SLAM; (W-1)/2 Semantic-NeRF); written +0.5 (nerfstudio convention)."""
     cy: Optional[float] = None
-    """Principal point y (default: 339.5 NICE-SLAM; (H-1)/2 Semantic-NeRF)."""
+    """Principal point y, same convention (default: 339.5 NICE-SLAM; (H-1)/2 Semantic-NeRF); written +0.5."""
     hfov: float = 90.0
     """Horizontal field of view in degrees of the Semantic-NeRF renderings."""
     semantic_info: Optional[Path] = None

@@ -255,7 +255,8 @@ def test_replica_nice_slam(tmp_path):
     for f, m in zip(meta["frames"], poses):
         np.testing.assert_allclose(f["transform_matrix"], m @ GL, atol=1e-8)
     assert meta["fl_x"] == pytest.approx(30 * 32 / 60) and meta["fl_y"] == pytest.approx(30 * 24 / 34)
-    assert meta["cx"] == pytest.approx(29.75 * 32 / 60) and meta["cy"] == pytest.approx(16.75 * 24 / 34)
+    # --cx/--cy are in NICE-SLAM's pixel-index convention; transforms.json is nerfstudio's (+0.5 px)
+    assert meta["cx"] == pytest.approx(30.25 * 32 / 60) and meta["cy"] == pytest.approx(17.25 * 24 / 34)
     assert not (dst / "classes.txt").exists()
     # NICE-SLAM defaults when the renders are at 1200x680 (checked on the intrinsics only)
     k = ds.scale_intrinsics(600.0, 600.0, 599.5, 339.5, (1200, 680), (640, 480))
@@ -288,8 +289,9 @@ def test_replica_semantic_nerf(tmp_path):
     assert [f["file_path"] for f in meta["frames"]] == ["images/000000.png", "images/000001.png",
                                                          "images/000002.png", "images/000010.png"]
     np.testing.assert_allclose(meta["frames"][3]["transform_matrix"], poses[10] @ GL, atol=1e-8)
-    # hfov 90 at 32x24: fx = fy = 16, cx = 15.5, cy = 11.5
-    assert (meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"]) == pytest.approx((16.0, 16.0, 15.5, 11.5))
+    # hfov 90 at 32x24: fx = fy = 16; Semantic-NeRF's centre (W-1)/2 = 15.5 (pixel-index convention) is 16 in
+    # nerfstudio's (pixel i's centre at i + 0.5)
+    assert (meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"]) == pytest.approx((16.0, 16.0, 16.0, 12.0))
     assert (dst / "classes.txt").read_text().splitlines() == ["unlabeled", "wall", "chair"]
     assert [c["stuff"] for c in json.loads((dst / "gt" / "classes.json").read_text())] == [False, True, False]
     out_sem = cv2.imread(str(dst / "gt" / "semantic" / "000010.png"), cv2.IMREAD_UNCHANGED)
@@ -303,6 +305,27 @@ def test_replica_semantic_nerf(tmp_path):
         ["images/000000.png", "images/000002.png"]
     with pytest.raises(DatasetError, match="not a Replica"):
         convert_replica(tmp_path, tmp_path / "y", verbose=False)
+
+
+def test_replica_principal_point_in_nerfstudio_convention(tmp_path):
+    """Replica renderers centre their cameras at (W - 1) / 2 with pixel i's centre at i (NICE-SLAM's config:
+    cx 599.5 for W 1200); nerfstudio casts rays through u + 0.5, so the centred camera must be written as
+    cx = W / 2. Half a pixel off, every ray of the converted scene would miss its pixel by 0.5 px."""
+    src = tmp_path / "room0"
+    (src / "results").mkdir(parents=True)
+    cv2.imwrite(str(src / "results" / "frame000000.jpg"), np.zeros((680, 1200, 3), np.uint8))
+    (src / "traj.txt").write_text(_traj_row(np.eye(4)) + "\n")
+    convert_replica(src, tmp_path / "nice", size=(640, 480), verbose=False)  # NICE-SLAM's default camera
+    meta = json.loads((tmp_path / "nice" / "transforms.json").read_text())
+    assert (meta["cx"], meta["cy"]) == pytest.approx((320.0, 240.0))  # (599.5 + 0.5) * 640 / 1200, 340 * 480 / 680
+
+    seq = tmp_path / "office_0" / "Sequence_1"
+    (seq / "rgb").mkdir(parents=True)
+    cv2.imwrite(str(seq / "rgb" / "rgb_0.png"), _img(40, 30, 0))
+    (seq / "traj_w_c.txt").write_text(_traj_row(np.eye(4)) + "\n")
+    convert_replica(seq, tmp_path / "snerf", size=(40, 30), verbose=False)
+    meta = json.loads((tmp_path / "snerf" / "transforms.json").read_text())
+    assert (meta["cx"], meta["cy"]) == pytest.approx((20.0, 15.0))
 
 
 def _write_scannetpp(root: Path):
