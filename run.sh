@@ -16,10 +16,17 @@ PY=${PYTHON:-$(command -v python3.11 || command -v python3)}
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
 
 setup_system() {
-    # libusb: open3d 0.20 links it even headless; python3-venv: Debian's python3 ships without venv.
+    # libusb: open3d 0.20 links it even headless; python3-venv: Debian's python3 ships without venv;
+    # ffmpeg: ns-render writes videos through it (mediapy). With "browser": chromium, for the test that opens
+    # the viser viewer in a headless browser.
     local need=()
     ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || need+=(libusb-1.0-0)
     "$PY" -c "import ensurepip, venv" 2>/dev/null || need+=(python3-venv)
+    command -v ffmpeg >/dev/null || need+=(ffmpeg)
+    if [ "${1:-}" = browser ] && [ -z "${CUES3D_BROWSER:-}" ]; then
+        command -v chromium >/dev/null || command -v chromium-browser >/dev/null || \
+            command -v google-chrome >/dev/null || need+=(chromium)
+    fi
     if [ ${#need[@]} -gt 0 ]; then
         echo "[run.sh] installing system packages: ${need[*]}"
         as_root apt-get update -qq
@@ -47,7 +54,7 @@ case "$cmd" in
     setup) setup_system; setup_python ;;
     demo) setup_system; setup_python; shift; exec "$VENV/bin/cues3d" demo "$@" ;;
     test)
-        setup_system; setup_python; shift
+        setup_system browser; setup_python; shift
         set +e
         "$VENV/bin/python" -m pytest tests "$@"
         rc=$?

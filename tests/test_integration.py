@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -159,6 +160,24 @@ def test_ns_render_semantic_and_panoptic(trained, tmp_path):
         assert len(list(out.rglob(f"{name}/*.jpg"))) == 2, name  # ns-render writes JPEG by default
 
 
+def test_ns_render_side_by_side_instance_video(trained, tmp_path):
+    """The README's video command: ns-render puts rgb | instance_rgb side by side in one mp4 (needs ffmpeg)."""
+    if shutil.which("ffmpeg") is None:
+        pytest.skip("no ffmpeg on PATH (mediapy writes videos with it): `apt-get install ffmpeg` (run.sh does)")
+    run_dir, _ = trained
+    video = tmp_path / "side_by_side.mp4"
+    run([BIN / "ns-render", "interpolate", "--load-config", run_dir / "config.yml", "--output-path", video,
+         "--rendered-output-names", "rgb", "instance_rgb", "--interpolation-steps", "4", "--frame-rate", "8"])
+    cap = cv2.VideoCapture(str(video))
+    frames = []
+    ok, frame = cap.read()
+    while ok:
+        frames.append(frame)
+        ok, frame = cap.read()
+    assert len(frames) >= 4
+    assert frames[0].shape[:2] == (48, 128)  # two 64x48 renders next to each other
+
+
 def test_render_labels_export_and_eval(trained, scene, tmp_path):
     run_dir, _ = trained
     cfg = run_dir / "config.yml"
@@ -270,3 +289,62 @@ def test_viewer_outputs_and_click_selection(trained):
         others = ids != expected
         assert torch.allclose(highlighted[~others], outputs["instance_rgb"][~others])
         assert torch.allclose(highlighted[others], outputs["instance_rgb"][others] * 0.2)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_viewer_in_headless_browser(trained, tmp_path):
+    """ns-viewer as a user starts it, opened in headless Chromium: the output dropdown offers the instance
+    renders (not the 200 logits), instance_rgb can be chosen and is rendered, and the Cues3D "Select instance"
+    control selects the instance under a real mouse click on the canvas."""
+    import importlib.util
+
+    # --import-mode=importlib (pyproject.toml) keeps tests/ off sys.path: load the helper from its file
+    spec = importlib.util.spec_from_file_location("viser_browser", Path(__file__).with_name("viser_browser.py"))
+    vb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(vb)
+    if vb.find_browser() is None:
+        pytest.skip("no chromium/chrome on PATH: `apt-get install chromium` (bash run.sh test does) "
+                    "or point CUES3D_BROWSER at a Chrome binary")
+    run_dir, _ = trained
+    port = _free_port()
+    log = open(tmp_path / "viewer.log", "w")
+    viewer = subprocess.Popen([str(BIN / "ns-viewer"), "--load-config", str(run_dir / "config.yml"),
+                               "--viewer.websocket-port", str(port)], stdout=log, stderr=subprocess.STDOUT, env=ENV)
+    try:
+        with vb.HeadlessBrowser(1200, 800) as browser:
+            vb.open_viewer(browser, f"http://127.0.0.1:{port}", timeout=300)
+            options = vb.dropdown_options(browser)
+            for name in ("rgb", "instance_rgb", "instance_overlay", "semantic_rgb", "panoptic_rgb"):
+                assert name in options, options
+            assert "instance_logits" not in options
+            vb.click_button(browser, "Hide Train Cams")
+            vb.choose_option(browser, "instance_rgb")
+            vb.reset_scroll(browser)
+            width, height = vb.wait_for_render(browser, min_width=128, timeout=300)
+            assert height > 0
+            assert vb.panel_text(browser, "Selected") == "none"
+            vb.click_button(browser, "Select instance (then click the scene)")
+            time.sleep(1.0)  # the server registers the pointer callback; the client then arms click events
+            vb.click_canvas(browser, 0.5, 0.5)
+            selected = browser.wait_for(
+                "(() => { const v = %s.value; return v !== 'none' && v; })()" % vb._select_expr("Selected"), timeout=120)
+            assert re.match(r"#\d+", selected), selected
+            shot = browser.screenshot(tmp_path / "viewer.png")
+        img = cv2.imread(str(shot))
+        assert img.shape[:2] == (800, 1200) and img.std() > 5  # a page, not a blank frame
+        log.flush()
+        assert "Viewer click → instance" in (tmp_path / "viewer.log").read_text()
+    finally:
+        viewer.terminate()
+        try:
+            viewer.wait(20)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
+        log.close()
