@@ -1,4 +1,4 @@
-"""nerfstudio's Trainer with resume stopping at the configured last iteration.
+"""nerfstudio's Trainer with resume stopping at the configured last iteration, and the method's post-training step.
 
 nerfstudio 1.1.5 runs ``max_num_iterations`` *more* steps after loading a checkpoint (its loop is
 ``range(start, start + max_num_iterations)``), so a run resumed at step 25k of a 30k schedule would train to 55k and
@@ -38,7 +38,12 @@ class Cues3DTrainer(Trainer):
             super().train()
         finally:
             self.config.max_num_iterations = total
-        # Post-training steps of the method (multi-view semantic voting); what they add to the model is saved
-        # into the final checkpoint, so ns-viewer / ns-render can show it.
-        if not self.stop_training and hasattr(self.pipeline, "after_training") and self.pipeline.after_training(self.base_dir):
-            self.save_checkpoint(self.step)
+
+    def _after_train(self) -> None:
+        # Post-training steps of the method (multi-view semantic voting) run here, before nerfstudio saves the
+        # final checkpoint (so what they add is in it, for ns-viewer / ns-render) and before, with --vis viewer,
+        # it keeps the process alive serving the viewer: after super().train() would be never for viewer runs.
+        if not self.stop_training and hasattr(self.pipeline, "after_training"):
+            with self.train_lock:  # the viewer renders under this lock; voting changes what it shows
+                self.pipeline.after_training(self.base_dir)
+        super()._after_train()

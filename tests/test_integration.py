@@ -151,6 +151,40 @@ def test_semantic_voting_after_training_is_in_checkpoint(trained, scene):
     assert int((state["_model.semantics.instance_class"] > 0).sum()) > 0
 
 
+def test_training_with_the_viewer_votes_before_serving(scene, tmp_path):
+    """With --vis viewer nerfstudio keeps serving the viewer after the last step; voting must happen before
+    that, so the viewer shows semantic_rgb and the final checkpoint holds the votes."""
+    args = [a for a in TRAIN_ARGS]
+    args[args.index("--vis") + 1] = "viewer+tensorboard"
+    log_path = tmp_path / "train.log"
+    with open(log_path, "w") as log:
+        # as users run it: the process does not exit after training, it goes on serving the viewer
+        proc = subprocess.Popen([str(a) for a in [BIN / "ns-train", "cues3d-tiny", "--data", scene, "--output-dir",
+                                                  tmp_path / "runs", "--timestamp", "viewer", *args,
+                                                  "--viewer.websocket-port", _free_port()]],
+                                stdout=log, stderr=subprocess.STDOUT, env=ENV)
+        try:
+            deadline = time.time() + 600
+            while "Training Finished" not in log_path.read_text() and proc.poll() is None and time.time() < deadline:
+                time.sleep(1)
+            assert proc.poll() is None, log_path.read_text()[-3000:]  # still serving the viewer
+            text = log_path.read_text()
+            assert "Training Finished" in text, text[-3000:]
+            assert text.index("Semantic voting:") < text.index("Training Finished")
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    run_dir = next((tmp_path / "runs").rglob("viewer"))
+    assert (run_dir / "instance_classes.json").exists()
+    import cues3d_ns  # noqa: F401
+
+    state = torch.load(run_dir / "nerfstudio_models" / "step-000000007.ckpt", map_location="cpu")["pipeline"]
+    assert int((state["_model.semantics.instance_class"] > 0).sum()) > 0
+
+
 def test_ns_render_semantic_and_panoptic(trained, tmp_path):
     run_dir, _ = trained
     out = tmp_path / "renders"
