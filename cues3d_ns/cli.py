@@ -146,9 +146,9 @@ class Disambiguate:
     """Override tau_n (points)."""
 
     def main(self) -> None:
-        from nerfstudio.utils.eval_utils import eval_setup
+        from cues3d_ns.inference import load_pipeline
 
-        _, pipeline, _, step = eval_setup(self.load_config, test_mode="test")
+        _, pipeline, step = load_pipeline(self.load_config, test_mode="test")
         for name in ("skip_disambiguation", "voxel_size", "match_distance", "min_matches"):
             if getattr(self, name) is not None:
                 setattr(pipeline.config, name, getattr(self, name))

@@ -27,10 +27,30 @@ def progress_bar() -> Progress:
 
 
 def load_pipeline(config_path: Path, test_mode: Literal["test", "val", "inference"] = "inference"):
-    """Load a trained Cues3D run (``config.yml``) like ns-viewer / ns-render do. Returns (config, pipeline, step)."""
+    """Load a trained Cues3D run (``config.yml``) like ns-viewer / ns-render do. Returns (config, pipeline, step).
+
+    The checkpoint is the one next to ``config.yml`` (``RUN/nerfstudio_models``) when it is there: nerfstudio's
+    ``eval_setup`` reads ``output_dir/experiment/method/timestamp`` as recorded at training time (relative to
+    the directory ns-train ran in), so a copied or moved run would be read from its old place while our
+    commands (vote, query) write their results next to the config they were given.
+    """
     from nerfstudio.utils.eval_utils import eval_setup
 
-    config, pipeline, _, step = eval_setup(Path(config_path), test_mode=test_mode)
+    run_dir = Path(config_path).parent
+    recorded = {}
+
+    def checkpoints_next_to_config(config):
+        if (run_dir / config.relative_model_dir).is_dir():
+            names = ("output_dir", "experiment_name", "method_name", "timestamp")
+            recorded.update({n: getattr(config, n) for n in names})
+            # get_base_dir() is f"{output_dir}/{experiment_name}/{method_name}/{timestamp}"; empty parts vanish
+            config.output_dir, config.experiment_name, config.method_name, config.timestamp = run_dir, "", "", ""
+        return config
+
+    config, pipeline, _, step = eval_setup(Path(config_path), test_mode=test_mode,
+                                           update_config_callback=checkpoints_next_to_config)
+    for name, value in recorded.items():  # the config as it was recorded, for anything that reads it later
+        setattr(config, name, value)
     pipeline.eval()
     return config, pipeline, step
 

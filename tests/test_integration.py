@@ -185,6 +185,24 @@ def test_training_with_the_viewer_votes_before_serving(scene, tmp_path):
     assert int((state["_model.semantics.instance_class"] > 0).sum()) > 0
 
 
+def test_disambiguate_cli_on_a_copied_run_reads_the_copy(trained, tmp_path):
+    """`cues3d disambiguate` re-runs phase 2 on a checkpoint; on a copied run it reads the copy's checkpoints
+    (nerfstudio would read the place recorded at training time), here one that only has step 4."""
+    import json
+
+    run_dir, _ = trained
+    copy = tmp_path / "moved"
+    shutil.copytree(run_dir, copy)
+    (copy / "nerfstudio_models" / "step-000000007.ckpt").unlink()
+    out = tmp_path / "p2"
+    run([BIN / "cues3d", "disambiguate", "--load-config", copy / "config.yml", "--output", out])
+    summary = json.loads((out / "phase2_summary.json").read_text())
+    assert summary["step"] == 4
+    assert summary["masks"] > 0 and 0 < summary["instances"] <= 199
+    assert len(list((out / "corrected_instances").glob("*.png"))) == 10  # the 10 training frames
+    assert (run_dir / "nerfstudio_models" / "step-000000007.ckpt").exists()  # the original is left as it was
+
+
 def test_ns_render_semantic_and_panoptic(trained, tmp_path):
     run_dir, _ = trained
     out = tmp_path / "renders"
@@ -291,6 +309,23 @@ def test_clip_vote_and_query_with_random_weights(trained, tmp_path):
     assert cv2.imread(str(tmp_path / "q.png")) is not None
     missing = run([BIN / "cues3d", "query", "--load-config", copy / "config.yml", "--text", "a chair"], check=False)
     assert missing.returncode != 0 and "local file" in (missing.stdout + missing.stderr)
+
+    # The viewer's text box: same ranking as the CLI (features stored in the checkpoint by `cues3d query`).
+    from types import SimpleNamespace
+
+    from cues3d_ns.inference import load_pipeline
+
+    _, pipeline, _ = load_pipeline(copy / "config.yml", test_mode="inference")
+    controls = pipeline.model.viewer_controls
+    controls._on_query(SimpleNamespace(value="a chair"))
+    assert controls.selected == [] and "clip-checkpoint" in controls.selected_text.value  # no weights configured
+    cfg = pipeline.model.config
+    cfg.clip_checkpoint, cfg.clip_model, cfg.clip_config_file = ckpt, "tiny-clip", cfg_file
+    controls._on_query(SimpleNamespace(value="a chair"))
+    cli_top = [int(m) for m in re.findall(r"^\d+\. instance +(\d+)", proc.stdout, flags=re.M)]
+    assert controls.selected == [i for i in cli_top[:3] if i > 0] and controls.selected, controls.selected_text.value
+    controls._on_query(SimpleNamespace(value=""))
+    assert controls.selected == []
 
 
 def test_viewer_outputs_and_click_selection(trained):
