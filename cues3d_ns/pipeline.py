@@ -224,20 +224,19 @@ class Cues3DPipeline(VanillaPipeline):
             "after": grouping_scores(np.asarray(new_ids), truth),
         }
 
-    def after_training(self, run_dir: Path) -> bool:
-        """Multi-view semantic voting when the scene has 2D semantic maps; True when the model changed."""
+    def after_training(self, run_dir: Path) -> None:
+        """Multi-view semantic voting when the scene has 2D semantic maps (the trainer saves the checkpoint after)."""
         from cues3d_ns.inference import save_vote_result, vote_semantics
 
         if self.phase != PHASE_CROSS_ENTROPY:
-            return False
+            return
         result = vote_semantics(self)
         if result is None:
             CONSOLE.print("No semantics/ + classes.txt in the scene: skipping semantic voting.")
-            return False
+            return
         save_vote_result(Path(run_dir), result)
         labelled = int((result["instance_class"][1:] > 0).sum())
         CONSOLE.print(f"Semantic voting: {labelled} instances labelled with {len(result['class_names']) - 1} classes")
-        return True
 
     def write_label_pngs(self, maps: List[np.ndarray], folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,23 @@ TRAIN_ARGS = [
 ]
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End a background ns-train / ns-viewer (they serve the viewer until killed)."""
+    proc.terminate()
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 def run(cmd, timeout=600, check=True):
     proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout)
     if check and proc.returncode != 0:
@@ -172,11 +189,7 @@ def test_training_with_the_viewer_votes_before_serving(scene, tmp_path):
             assert "Training Finished" in text, text[-3000:]
             assert text.index("Semantic voting:") < text.index("Training Finished")
         finally:
-            proc.terminate()
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            _stop(proc)
     run_dir = next((tmp_path / "runs").rglob("viewer"))
     assert (run_dir / "instance_classes.json").exists()
     import cues3d_ns  # noqa: F401
@@ -360,24 +373,11 @@ def test_viewer_outputs_and_click_selection(trained):
         assert torch.allclose(highlighted[others], outputs["instance_rgb"][others] * 0.2)
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_viewer_in_headless_browser(trained, tmp_path):
     """ns-viewer as a user starts it, opened in headless Chromium: the output dropdown offers the instance
     renders (not the 200 logits), instance_rgb can be chosen and is rendered, and the Cues3D "Select instance"
     control selects the instance under a real mouse click on the canvas."""
-    import importlib.util
-
-    # --import-mode=importlib (pyproject.toml) keeps tests/ off sys.path: load the helper from its file
-    spec = importlib.util.spec_from_file_location("viser_browser", Path(__file__).with_name("viser_browser.py"))
-    vb = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(vb)
+    import viser_browser as vb  # tests/ is on pytest's pythonpath (pyproject.toml)
     if vb.find_browser() is None:
         pytest.skip("no chromium/chrome on PATH: `apt-get install chromium` (bash run.sh test does) "
                     "or point CUES3D_BROWSER at a Chrome binary")
@@ -399,11 +399,7 @@ def test_viewer_in_headless_browser(trained, tmp_path):
             width, height = vb.wait_for_render(browser, min_width=128, timeout=300)
             assert height > 0
             assert vb.panel_text(browser, "Selected") == "none"
-            vb.click_button(browser, "Select instance (then click the scene)")
-            time.sleep(1.0)  # the server registers the pointer callback; the client then arms click events
-            vb.click_canvas(browser, 0.5, 0.5)
-            selected = browser.wait_for(
-                "(() => { const v = %s.value; return v !== 'none' && v; })()" % vb._select_expr("Selected"), timeout=120)
+            selected = vb.select_instance_at(browser, 0.5, 0.5)
             assert re.match(r"#\d+", selected), selected
             shot = browser.screenshot(tmp_path / "viewer.png")
         img = cv2.imread(str(shot))
@@ -411,9 +407,5 @@ def test_viewer_in_headless_browser(trained, tmp_path):
         log.flush()
         assert "Viewer click → instance" in (tmp_path / "viewer.log").read_text()
     finally:
-        viewer.terminate()
-        try:
-            viewer.wait(20)
-        except subprocess.TimeoutExpired:
-            viewer.kill()
+        _stop(viewer)
         log.close()

@@ -16,7 +16,6 @@ What each dataset's GT allows ``cues3d eval`` to score (as in the paper): ScanNe
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import os
@@ -29,21 +28,8 @@ import cv2
 import numpy as np
 import pytest
 
+import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
 from cues3d_ns.datasets import SCANNET20_NAMES
-
-
-def _load_writers():
-    # pytest runs with --import-mode=importlib (pyproject.toml): tests/ is not on sys.path, so load the helper
-    # module from its file.
-    path = Path(__file__).with_name("real_format_writers.py")
-    spec = importlib.util.spec_from_file_location("real_format_writers", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up here
-    spec.loader.exec_module(module)
-    return module
-
-
-rfw = _load_writers()
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200"}

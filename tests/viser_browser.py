@@ -160,10 +160,13 @@ def _select_expr(label: str) -> str:
     return _FIND_SELECT % json.dumps(label)
 
 
-def _options_expr(label: str) -> str:
-    """The open dropdown's options. Mantine keeps every dropdown's listbox in the DOM (hidden, and not linked to
-    its input), so "the open one" is the visible one."""
-    return ("[...document.querySelectorAll('[role=option]')].filter(e => e.offsetParent !== null)")
+# The open dropdown's options. Mantine keeps every dropdown's listbox in the DOM (hidden, and not linked to its
+# input), so "the open one" is the visible one.
+_VISIBLE_OPTIONS = "[...document.querySelectorAll('[role=option]')].filter(e => e.offsetParent !== null)"
+
+
+def _open_dropdown(browser: HeadlessBrowser, label: str) -> None:
+    browser.evaluate(f"(() => {{ const i = {_select_expr(label)}; i.focus(); i.click(); }})()")
 
 
 def open_viewer(browser: HeadlessBrowser, url: str, timeout: float = 120.0) -> None:
@@ -202,6 +205,16 @@ def panel_text(browser: HeadlessBrowser, label: str) -> Optional[str]:
     return browser.evaluate(f"(() => {{ const i = {_select_expr(label)}; return i ? i.value : null; }})()")
 
 
+def select_instance_at(browser: HeadlessBrowser, fx: float, fy: float, timeout: float = 120.0) -> str:
+    """The Cues3D viewer controls as a user works them: arm "Select instance", click the canvas at (fx, fy),
+    wait for the "Selected" field to change from "none"; returns its text (e.g. "#2 table (p=0.96)")."""
+    click_button(browser, "Select instance (then click the scene)")
+    time.sleep(1.0)  # the server registers the pointer callback; the client then arms click events
+    click_canvas(browser, fx, fy)
+    return browser.wait_for(f"(() => {{ const v = {_select_expr('Selected')}.value; return v !== 'none' && v; }})()",
+                            timeout=timeout)
+
+
 def render_resolution(browser: HeadlessBrowser) -> Optional[Tuple[int, int]]:
     """(width, height) of the last image the server sent, from the panel's "Resolution: WxHpx" line."""
     found = browser.evaluate("(document.body.innerText.match(/Resolution: (\\d+)x(\\d+)px/) || []).slice(1)")
@@ -219,14 +232,10 @@ def wait_for_render(browser: HeadlessBrowser, min_width: int, timeout: float = 6
     raise TimeoutError(f"no render of width >= {min_width} within {timeout:.0f} s (last: {render_resolution(browser)})")
 
 
-def dropdown_value(browser: HeadlessBrowser, label: str = "Output type") -> str:
-    return browser.evaluate(f"{_select_expr(label)}.value")
-
-
 def dropdown_options(browser: HeadlessBrowser, label: str = "Output type", timeout: float = 30.0) -> List[str]:
     """Open the dropdown, read its options, close it again."""
-    browser.evaluate(f"(() => {{ const i = {_select_expr(label)}; i.focus(); i.click(); }})()")
-    options = browser.wait_for(f"(() => {{ const o = {_options_expr(label)}.map(e => e.textContent.trim());"
+    _open_dropdown(browser, label)
+    options = browser.wait_for(f"(() => {{ const o = {_VISIBLE_OPTIONS}.map(e => e.textContent.trim());"
                                " return o.length ? o : null; })()", timeout=timeout)
     browser.evaluate("document.activeElement && document.activeElement.blur()")
     browser.send("Input.dispatchKeyEvent", type="keyDown", key="Escape", code="Escape", windowsVirtualKeyCode=27)
@@ -236,9 +245,9 @@ def dropdown_options(browser: HeadlessBrowser, label: str = "Output type", timeo
 
 def choose_option(browser: HeadlessBrowser, option: str, label: str = "Output type", timeout: float = 30.0) -> None:
     """Pick ``option`` in the dropdown the way a user does (open it, click the option) and wait for the value."""
-    browser.evaluate(f"(() => {{ const i = {_select_expr(label)}; i.focus(); i.click(); }})()")
+    _open_dropdown(browser, label)
     browser.wait_for(
-        f"(() => {{ const o = {_options_expr(label)}.find(e => e.textContent.trim() === {json.dumps(option)});"
+        f"(() => {{ const o = {_VISIBLE_OPTIONS}.find(e => e.textContent.trim() === {json.dumps(option)});"
         " if (!o) return false;"
         " for (const t of ['mousedown', 'mouseup', 'click'])"
         "   o.dispatchEvent(new MouseEvent(t, {bubbles: true, cancelable: true}));"
@@ -308,12 +317,7 @@ def main() -> None:
         reset_scroll(browser)
         print("render", wait_for_render(browser, args.min_width))
         if args.click:
-            # the Cues3D viewer controls: arm "Select instance", click the scene, read the selection back
-            click_button(browser, "Select instance (then click the scene)")
-            time.sleep(1.0)
-            click_canvas(browser, *args.click)
-            print("Selected:", browser.wait_for(
-                f"(() => {{ const v = {_select_expr('Selected')}.value; return v !== 'none' && v; }})()", timeout=120))
+            print("Selected:", select_instance_at(browser, *args.click))
             time.sleep(1.0)
             print("render", wait_for_render(browser, args.min_width))
             reset_scroll(browser)
