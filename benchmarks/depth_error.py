@@ -1,0 +1,60 @@
+"""Rendered depth of a trained run against the scene's GT depth maps, per training view (prints a table).
+
+    python benchmarks/depth_error.py --load-config RUN/config.yml [--views 0 25 50]
+
+Phase 2 back-projects masks with the rendered depth, so its error bounds what the 3D grouping can do. Needs
+``<scene>/gt/depth/<image stem>.png`` (z-depth in millimetres, as ``cues3d synth`` writes). Depths are compared
+as camera z in metres: nerfstudio renders distance along the unit ray, divided here by the ray's length per unit
+z, and the model's units are converted with the dataparser scale (``Cues3DPipeline.scene_scale``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--load-config", type=Path, required=True, help="the run's config.yml")
+    parser.add_argument("--scene", type=Path, default=None, help="scene folder (default: the run's --data)")
+    parser.add_argument("--views", type=int, nargs="+", default=[0, 25, 50], help="training-view indices")
+    args = parser.parse_args()
+
+    from cues3d_ns.inference import load_pipeline
+
+    config, pipeline, _ = load_pipeline(args.load_config, test_mode="test")
+    scene = args.scene or Path(config.pipeline.datamanager.data)
+    dataset = pipeline.datamanager.train_dataset
+    names = dataset._dataparser_outputs.image_filenames
+    metres = 1.0 / pipeline.scene_scale()
+    print(f"{'view':>12} | GT median z (m) | rendered median z (m) | median |error| (m) | <5 cm | <10 cm | accumulation")
+    print("-" * 108)
+    for i in args.views:
+        stem = Path(names[i]).stem
+        gt_path = scene / "gt" / "depth" / f"{stem}.png"
+        gt = cv2.imread(str(gt_path), cv2.IMREAD_UNCHANGED)
+        if gt is None:
+            raise SystemExit(f"{gt_path}: missing (this benchmark needs GT depth maps)")
+        gt = gt.astype(np.float64) / 1000.0
+        camera = dataset.cameras[i : i + 1]
+        with torch.no_grad():
+            out = pipeline.model.get_outputs_for_camera(camera)
+        h, w = gt.shape
+        fx, fy, cx, cy = (float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy"))
+        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        ray_per_z = np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
+        z = out["depth"][..., 0].cpu().numpy() * metres / ray_per_z
+        valid = gt > 0
+        err = np.abs(z - gt)[valid]
+        acc = float(out["accumulation"].mean())
+        print(f"{stem:>12} | {np.median(gt[valid]):15.2f} | {np.median(z[valid]):21.2f} | {np.median(err):18.2f} | "
+              f"{(err < 0.05).mean():5.0%} | {(err < 0.10).mean():6.0%} | {acc:12.2f}")
+
+
+if __name__ == "__main__":
+    main()
