@@ -216,6 +216,18 @@ def test_disambiguate_cli_on_a_copied_run_reads_the_copy(trained, tmp_path):
     assert (run_dir / "nerfstudio_models" / "step-000000007.ckpt").exists()  # the original is left as it was
 
 
+def test_depth_error_benchmark_prints_its_table(trained):
+    """The README's `python benchmarks/depth_error.py --load-config RUN/config.yml` on the tiny run."""
+    run_dir, _ = trained
+    script = Path(__file__).parents[1] / "benchmarks" / "depth_error.py"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--views", "0", "3"])
+    rows = [line for line in proc.stdout.splitlines() if re.match(r"\s*frame_\d+ \|", line)]
+    assert len(rows) == 2
+    gt_median = float(rows[0].split("|")[1])
+    assert 0.5 < gt_median < 10.0  # metres: the generated room, not model units
+    assert all(0.0 <= float(r.split("|")[-1]) <= 1.0 for r in rows)  # accumulation
+
+
 def test_ns_render_semantic_and_panoptic(trained, tmp_path):
     run_dir, _ = trained
     out = tmp_path / "renders"
