@@ -39,7 +39,7 @@ from cues3d_ns.mask_import import MasksImport, MasksSam
 
 @dataclass
 class Synth:
-    """Generate the built-in demo scene: a textured room with look-alike furniture, GT and simulated 2D segmenter output."""
+    """Generate the built-in demo scene: a textured room with look-alike furniture and small things, GT and simulated 2D segmenter output."""
 
     output: Path
     """Folder to write the scene into (nerfstudio transforms.json layout)."""
@@ -51,11 +51,14 @@ class Synth:
     """Image height in pixels."""
     seed: int = 0
     """Random seed (scene layout noise, segmenter noise)."""
+    layout: Literal["tabletop", "basic"] = "tabletop"
+    """tabletop: the furniture room plus 16 small things (cups, books, toys, bottles) on it; basic: the furniture room alone (24 objects, the README's older figures)."""
 
     def main(self) -> None:
         from cues3d_ns.synth import generate_scene
 
-        summary = generate_scene(self.output, frames=self.frames, width=self.width, height=self.height, seed=self.seed)
+        summary = generate_scene(self.output, frames=self.frames, width=self.width, height=self.height, seed=self.seed,
+                                 layout=self.layout)
         CONSOLE.print(f"Wrote scene to {self.output}")
         CONSOLE.print_json(json.dumps(summary, default=str))
 
@@ -102,13 +105,15 @@ class Demo:
     """Override cues3d-tiny's iteration count (the phase switch scales with it)."""
     device: Optional[str] = None
     """cpu or cuda (default: cuda when available)."""
+    layout: Literal["tabletop", "basic"] = "tabletop"
+    """Scene layout, as cues3d synth --layout (basic: the 24-object room the README's older demo figures are from)."""
 
     def main(self) -> None:
         from cues3d_ns.synth import generate_scene
 
         scene = self.output / "scene"
         t0 = time.perf_counter()
-        generate_scene(scene, frames=self.frames)
+        generate_scene(scene, frames=self.frames, layout=self.layout)
         t_synth = time.perf_counter() - t0
         config = train_config(scene, self.output / "runs", max_num_iterations=self.max_num_iterations, device=self.device)
         t1 = time.perf_counter()

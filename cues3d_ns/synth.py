@@ -14,15 +14,19 @@ What makes it a useful test bed rather than a toy:
 * look-alike objects: four *identical* chairs (same geometry and texture, different position/orientation) and
   two identical tables.  Telling them apart is exactly what the method's 3D cues are for, since appearance
   cannot do it;
-* small objects (boxes on tables, a bedside lamp) that a 2D segmenter often misses;
+* small objects that a 2D segmenter often misses: in the default ``tabletop`` layout 16 small things (cups,
+  books, toys, bottles; look-alikes among them) stand on the tables, two chair seats, the nightstand, the
+  bookshelf, the bed and the sofa, ~20 to ~200 pixels at 160x120 (mean over the views they appear in), besides
+  the boxes on the tables and the bedside lamp that the ``basic`` layout (the furniture room alone, 24 objects,
+  :data:`LAYOUTS`) has as well;
 * "stuff" (walls, floor, ceiling) that an entity segmenter segments too;
 * procedural, view-independent (lambertian) textures everywhere, so a NeRF can recover the geometry;
 * a simulated 2D segmenter (:func:`simulate_segmenter`) with per-frame ID shuffling, merges, splits, missed
   small masks, wobbly boundaries and unlabeled pixels; and a simulated open-vocabulary semantic segmenter
   with plausible, per-frame independent class confusions.  All rates live in :class:`SegmenterNoise`.
 
-The scene layout and the camera path are fixed (so results are comparable across seeds); ``seed`` drives the
-simulated segmenter noise and the GT point sampling.  Everything is deterministic given the seed.
+The scene layout (one of :data:`LAYOUTS`) and the camera path are fixed (so results are comparable across seeds);
+``seed`` drives the simulated segmenter noise and the GT point sampling.  Everything is deterministic given the seed.
 
 World frame: metres, z up, the room spans [0, 6] x [0, 5] x [0, 2.7].  Cameras follow nerfstudio / OpenGL
 conventions (camera looks along -z, +y up, +x right, rays through pixel centres (u + 0.5, v + 0.5)).
@@ -43,7 +47,13 @@ from cues3d_ns import safe_io
 
 __all__ = [
     "CLASSES",
+    "BASIC_CLASSES",
+    "SMALL_CLASSES",
     "STUFF_CLASSES",
+    "LAYOUTS",
+    "DEFAULT_LAYOUT",
+    "layout_objects",
+    "layout_classes",
     "CONFUSIONS",
     "SegmenterNoise",
     "Scene",
@@ -81,9 +91,17 @@ CLASSES: Tuple[str, ...] = (
     "box",
     "picture",
     "door",
+    # the small things of the "tabletop" layout (appended, so the basic layout's class ids are unchanged)
+    "cup",
+    "book",
+    "toy",
+    "bottle",
 )
 STUFF_CLASSES: Tuple[str, ...] = ("wall", "floor", "ceiling")
 CLASS_ID: Dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
+BASIC_CLASSES: Tuple[str, ...] = CLASSES[: CLASS_ID["door"] + 1]
+"""The class list of the basic layout (what ``classes.txt`` held before the small things existed)."""
+SMALL_CLASSES: Tuple[str, ...] = CLASSES[len(BASIC_CLASSES):]
 
 # Confusions a real open-vocabulary classifier makes: class -> [(confused class, relative weight), ...].
 # Classes missing here (floor, ceiling) are never confused.
@@ -99,6 +117,13 @@ CONFUSIONS: Dict[str, List[Tuple[str, float]]] = {
     "picture": [("door", 2.0), ("wall", 1.0)],
     "door": [("picture", 1.0), ("wall", 1.0), ("cabinet", 0.5)],
     "wall": [("door", 1.0)],
+    # small things: confused with each other and with the other small-object class (box), as an open-vocabulary
+    # classifier does on a few dozen pixels.  (Entries of the basic classes are left as they were: adding a small
+    # class as their confusion would change the basic layout's simulated semantics.)
+    "cup": [("bottle", 2.0), ("box", 1.0), ("toy", 0.5)],
+    "book": [("box", 2.0), ("picture", 0.5), ("toy", 0.5)],
+    "toy": [("box", 2.0), ("cup", 0.5), ("book", 0.5)],
+    "bottle": [("cup", 2.0), ("lamp", 0.5), ("toy", 0.5)],
 }
 
 
@@ -322,6 +347,32 @@ def _tex_door(p, ax, lo, hi, prm):
     return col
 
 
+def _tex_book_cover(p, ax, lo, hi, prm):
+    """A book: coloured covers on its two largest faces (normal along the box's thinnest side) and the spine (local
+    -x), cream page edges with fine lines elsewhere, a title band in the middle of the covers."""
+    col = _rgb(prm[0]) * (0.9 + 0.2 * (_fbm(p, 18.0, 2, 111) - 0.5))[:, None]
+    ext = hi - lo
+    thin = ext.argmin(-1)
+    rows = np.arange(len(p))
+    cover = ax == thin
+    spine = (ax == 0) & (p[:, 0] <= lo[:, 0] + 1e-9)
+    pages = ~cover & ~spine
+    across = p[rows, thin] - lo[rows, thin]  # page lines run across the book's thickness
+    leaf = 0.86 + 0.1 * (np.sin(2.0 * np.pi * across / 0.004) > 0)
+    col[pages] = np.asarray((0.93, 0.90, 0.80))[None] * leaf[pages, None]
+    rel = (p - 0.5 * (lo + hi)) / np.maximum(ext, 1e-9)  # -0.5..0.5 along each local axis
+    other = np.where(thin[:, None] == np.arange(3)[None], 0.0, np.abs(rel))
+    title = cover & (other[:, 0] < 0.3) & (np.sort(other, axis=1)[:, 1] < 0.12)
+    col[title] = prm[1]
+    return col
+
+
+def _tex_plush(p, ax, lo, hi, prm):
+    """Fur: a base colour with fine, strong blotches."""
+    base = _rgb(prm[0])
+    return base * (0.8 + 0.4 * _fbm(p, 60.0, 2, 121))[:, None]
+
+
 # material name -> (texture function, params)
 MATERIALS: Dict[str, Tuple[TextureFn, tuple]] = {
     "floor": (_tex_floor, ()),
@@ -347,6 +398,19 @@ MATERIALS: Dict[str, Tuple[TextureFn, tuple]] = {
     "picture_a": (_tex_picture, (501, (1.0, 0.85, 0.7))),
     "picture_b": (_tex_picture, (777, (0.7, 0.85, 1.0))),
     "door": (_tex_door, ()),
+    # small things (tabletop layout)
+    "ceramic_white": (_tex_plain, ((0.93, 0.93, 0.90), 15.0, 0.10)),
+    "plastic_blue": (_tex_plain, ((0.15, 0.35, 0.85), 12.0, 0.12)),
+    "plastic_red": (_tex_plain, ((0.85, 0.12, 0.10), 12.0, 0.12)),
+    "plastic_yellow": (_tex_plain, ((0.95, 0.80, 0.10), 12.0, 0.12)),
+    "plastic_green": (_tex_plain, ((0.15, 0.65, 0.25), 12.0, 0.12)),
+    "rubber": (_tex_plain, ((0.08, 0.08, 0.09), 30.0, 0.2)),
+    "steel": (_tex_plain, ((0.62, 0.64, 0.68), 25.0, 0.2)),
+    "glass_green": (_tex_plain, ((0.20, 0.50, 0.28), 10.0, 0.25)),
+    "book_red": (_tex_book_cover, ((0.62, 0.10, 0.12), (0.90, 0.80, 0.30))),
+    "book_blue": (_tex_book_cover, ((0.10, 0.22, 0.55), (0.92, 0.92, 0.92))),
+    "plush": (_tex_plush, ((0.62, 0.42, 0.22),)),
+    "plush_light": (_tex_plush, ((0.85, 0.72, 0.52),)),
 }
 
 # --------------------------------------------------------------------------------------------------------------
@@ -431,6 +495,49 @@ TEMPLATES: Dict[str, List[Tuple[Box, str]]] = {
         ((-0.45, 0.0, 0.0, 0.45, 0.04, 2.05), "door"),
         ((0.30, 0.04, 0.98, 0.40, 0.08, 1.02), "metal"),  # handle
     ],
+    # ---- small things of the tabletop layout (10 to 36 cm: ~20 to ~200 pixels at 160x120, see LAYOUTS)
+    "mug": [
+        ((-0.045, -0.045, 0.0, 0.045, 0.045, 0.105), "ceramic_white"),
+        ((0.045, -0.009, 0.022, 0.068, 0.009, 0.085), "ceramic_white"),  # handle at +x
+    ],
+    "book_flat": [((-0.14, -0.10, 0.0, 0.14, 0.10, 0.05), "book_red")],  # a lying hardcover, spine at -x
+    "book_display": [((-0.085, -0.015, 0.0, 0.085, 0.015, 0.24), "book_blue")],  # standing, cover to the front
+    "notebook": [((-0.105, -0.075, 0.0, 0.105, 0.075, 0.018), "book_blue")],
+    "toy_car": [
+        ((-0.08, -0.04, 0.015, 0.08, 0.04, 0.055), "plastic_red"),  # body, along x
+        ((-0.037, -0.035, 0.055, 0.037, 0.035, 0.085), "plastic_red"),  # cabin
+        ((-0.065, -0.046, 0.0, -0.035, 0.046, 0.03), "rubber"),  # wheels (one bar per axle, through the body)
+        ((0.035, -0.046, 0.0, 0.065, 0.046, 0.03), "rubber"),
+    ],
+    "toy_robot": [
+        ((-0.045, -0.026, 0.0, 0.045, 0.026, 0.09), "steel"),  # legs
+        ((-0.06, -0.04, 0.09, 0.06, 0.04, 0.21), "plastic_yellow"),  # torso
+        ((-0.08, -0.016, 0.12, 0.08, 0.016, 0.20), "steel"),  # arms, through the torso
+        ((-0.04, -0.04, 0.21, 0.04, 0.04, 0.275), "steel"),  # head
+    ],
+    "teddy": [
+        ((-0.10, -0.075, 0.0, 0.10, 0.075, 0.20), "plush"),  # body
+        ((-0.075, -0.07, 0.20, 0.075, 0.07, 0.325), "plush"),  # head
+        ((-0.075, -0.02, 0.325, -0.03, 0.02, 0.36), "plush"),  # ears
+        ((0.03, -0.02, 0.325, 0.075, 0.02, 0.36), "plush"),
+        ((-0.03, 0.07, 0.225, 0.03, 0.095, 0.26), "plush_light"),  # snout, at the front (+y)
+    ],
+    "toy_blocks": [
+        ((-0.08, -0.04, 0.0, 0.0, 0.04, 0.08), "plastic_red"),
+        ((0.0, -0.04, 0.0, 0.08, 0.04, 0.08), "plastic_green"),
+        ((-0.04, -0.04, 0.08, 0.04, 0.04, 0.16), "plastic_yellow"),
+    ],
+    "toy_truck": [
+        ((-0.15, -0.07, 0.03, 0.06, 0.07, 0.10), "plastic_yellow"),  # load bed, along x
+        ((0.06, -0.07, 0.03, 0.15, 0.07, 0.16), "plastic_blue"),  # cab at +x
+        ((-0.12, -0.075, 0.0, -0.07, 0.075, 0.05), "rubber"),  # wheels (one bar per axle)
+        ((0.07, -0.075, 0.0, 0.12, 0.075, 0.05), "rubber"),
+    ],
+    "bottle": [
+        ((-0.04, -0.04, 0.0, 0.04, 0.04, 0.20), "glass_green"),
+        ((-0.015, -0.015, 0.20, 0.015, 0.015, 0.28), "glass_green"),  # neck
+        ((-0.018, -0.018, 0.28, 0.018, 0.018, 0.295), "plastic_red"),  # cap
+    ],
 }
 
 ROOM_SIZE = (6.0, 5.0, 2.7)
@@ -458,6 +565,53 @@ _LAYOUT: List[Tuple[str, str, str, Tuple[float, float, float], int]] = [
     ("picture", "picture", "picture_small", (0.00, 4.05, 0.0), 3),  # on wall x = 0, above the bed
     ("door", "door", "door", (1.30, 0.00, 0.0), 0),  # in wall y = 0
 ]
+
+# The small things the "tabletop" layout adds on the furniture above (same columns).  Look-alikes: three identical
+# mugs, three teddies, two sets of blocks and two bottles, each an exact copy of its template.  Support heights: tables
+# 0.75, chair seats 0.47, sofa cushion 0.48, mattress 0.52, nightstand 0.55, bookshelf boards 0.94 / 1.40 (its front
+# at x = 5.64, world y = 2.60 + the shelf's local x).  The camera loop looks across the room, so the things on the
+# central table are seen from ~2 m and those by the walls from 4-5 m (the few under ~50 px).
+_SMALL_THINGS: List[Tuple[str, str, str, Tuple[float, float, float], int]] = [
+    ("cup", "cup", "mug", (2.62, 2.30, 0.75), 0),  # table 1 (the middle of the room)
+    ("cup", "cup", "mug", (2.90, 2.72, 0.75), 1),
+    ("book", "book", "book_flat", (3.38, 2.72, 0.75), 0),
+    ("toy", "toy", "toy_car", (2.60, 2.70, 0.75), 3),
+    ("toy", "toy", "toy_robot", (3.05, 2.55, 0.75), 0),
+    ("toy", "toy", "toy_blocks", (3.47, 2.25, 0.75), 0),
+    ("toy", "toy", "teddy", (2.75, 1.80, 0.47), 0),  # on chair 1's seat, facing the table
+    ("toy", "toy", "teddy", (3.25, 3.20, 0.47), 2),  # on chair 2's seat, facing it
+    ("cup", "cup", "mug", (4.72, 3.88, 0.75), 2),  # table 2
+    ("bottle", "bottle", "bottle", (4.90, 4.32, 0.75), 0),
+    ("toy", "toy", "toy_truck", (4.45, 3.92, 0.75), 0),
+    ("toy", "toy", "teddy", (4.10, 0.62, 0.48), 0),  # on the sofa
+    ("book", "book", "book_display", (5.90, 2.30, 1.40), 1),  # bookshelf, standing, cover to the room (-x)
+    ("toy", "toy", "toy_blocks", (5.78, 2.90, 0.94), 1),  # bookshelf, beside the books
+    ("book", "book", "notebook", (1.55, 3.80, 0.52), 0),  # on the bed
+    ("bottle", "bottle", "bottle", (0.13, 2.82, 0.55), 0),  # nightstand, beside the lamp
+]
+
+LAYOUTS: Dict[str, str] = {
+    "tabletop": "the default: the furniture room plus 16 small things (cups, books, toys, bottles) on its surfaces",
+    "basic": "the furniture room alone (24 objects), the scene of the measurements made before the small things",
+}
+"""Layout name -> one-line description (``cues3d synth --layout``)."""
+DEFAULT_LAYOUT = "tabletop"
+
+
+def _check_layout(layout: str) -> str:
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown synth layout {layout!r} (choose from {', '.join(LAYOUTS)})")
+    return layout
+
+
+def layout_objects(layout: str = DEFAULT_LAYOUT) -> List[Tuple[str, str, str, Tuple[float, float, float], int]]:
+    """The placed objects (prefix, class, template, origin, yaw) of a layout, furniture first."""
+    return list(_LAYOUT) + (list(_SMALL_THINGS) if _check_layout(layout) == "tabletop" else [])
+
+
+def layout_classes(layout: str = DEFAULT_LAYOUT) -> Tuple[str, ...]:
+    """The class list (``classes.txt``) of a layout: the basic layout keeps the old 14 classes exactly."""
+    return CLASSES if _check_layout(layout) == "tabletop" else BASIC_CLASSES
 
 
 def _rot(k: int) -> np.ndarray:
@@ -488,8 +642,9 @@ class Scene:
         return len(self.instances)
 
 
-def build_scene() -> Scene:
-    """The fixed room layout: 4 walls + floor + ceiling (stuff) and 18 furniture instances (things)."""
+def build_scene(layout: str = DEFAULT_LAYOUT) -> Scene:
+    """The fixed room: 4 walls + floor + ceiling (stuff) and 18 furniture instances (things), plus, in the
+    ``tabletop`` layout (the default), 16 small things on the furniture (see :data:`LAYOUTS`)."""
     L, W, H = ROOM_SIZE
     T = _WALL_T
     # The room slabs tile the outside of the room without overlapping: walls normal to x cover the corners so
@@ -518,7 +673,7 @@ def build_scene() -> Scene:
                               yaw_deg=0, boxes=[list(map(float, box))]))
         rows.append((lo, hi, iid, material, lo, hi, np.eye(3), np.zeros(3)))
 
-    for prefix, cls, template, origin, k in _LAYOUT:
+    for prefix, cls, template, origin, k in layout_objects(layout):
         iid = len(instances) + 1
         R, o = _rot(k), np.array(origin, dtype=np.float64)
         world_boxes = []
@@ -1037,14 +1192,17 @@ def generate_scene(
     seed: int = 0,
     progress: bool = True,
     noise: Optional[SegmenterNoise] = None,
+    layout: str = DEFAULT_LAYOUT,
 ) -> dict:
     """Render the synthetic room into ``output`` (nerfstudio layout + GT, see the module docstring) and return a
-    summary dict (frames, objects, classes, mean masks per frame, noise event counts, ...)."""
+    summary dict (frames, objects, classes, mean masks per frame, noise event counts, ...).  ``layout`` is one
+    of :data:`LAYOUTS`; ``basic`` writes exactly the scene (and class list) of the time before the small things."""
     t0 = time.time()
     output = Path(output)
     noise = noise or SegmenterNoise()
+    classes = layout_classes(layout)
     _prepare_output(output)
-    scene = build_scene()
+    scene = build_scene(layout)
     K = intrinsics(width, height)
     poses = camera_poses(frames)
     for c2w in poses:  # the camera path must stay in free space (cast_rays assumes origins outside all boxes)
@@ -1056,6 +1214,7 @@ def generate_scene(
     stats = dict(masks=[], gt=[], unlabeled=[], merges=0, splits=0, drops=0, disconnected=0, confusions=0)
     frame_events = []
     seen = np.zeros(scene.num_instances + 1, dtype=np.int64)
+    area = np.zeros(scene.num_instances + 1, dtype=np.int64)  # GT pixels per instance over all frames
 
     bar = None
     if progress:
@@ -1091,6 +1250,7 @@ def generate_scene(
             )
             ids = np.unique(gt_inst)
             seen[ids[ids > 0]] += 1
+            area += np.bincount(gt_inst.ravel(), minlength=len(area))[: len(area)]
             stats["masks"].append(ev["num_masks"])
             stats["gt"].append(int((ids > 0).sum()))
             stats["unlabeled"].append(float((sim_inst == 0).mean()))
@@ -1109,13 +1269,15 @@ def generate_scene(
         **K,
         "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
         "frames": frames_meta,
-        "cues3d_synth": {"seed": int(seed), "version": SYNTH_VERSION, "generator": "cues3d_ns.synth"},
+        "cues3d_synth": {"seed": int(seed), "version": SYNTH_VERSION, "generator": "cues3d_ns.synth",
+                         "layout": layout},
     }
     safe_io.replace_user_file(output / "transforms.json", json.dumps(transforms, indent=2))
-    safe_io.write_text(output / "classes.txt", "\n".join(CLASSES) + "\n")
+    safe_io.write_text(output / "classes.txt", "\n".join(classes) + "\n")
     gt = output / "gt"
+    # No benchmark_id: the synth room's benchmark label space is its own class ids (export maps them 1:1).
     safe_io.write_text(gt / "classes.json",
-        json.dumps([{"id": i, "name": n, "stuff": n in STUFF_CLASSES} for i, n in enumerate(CLASSES)], indent=2)
+        json.dumps([{"id": i, "name": n, "stuff": n in STUFF_CLASSES} for i, n in enumerate(classes)], indent=2)
     )
     safe_io.write_text(gt / "instances.json", json.dumps(scene.instances, indent=2))
 
@@ -1129,16 +1291,22 @@ def generate_scene(
     safe_io.write_text(gt / "points_labels.txt", "\n".join(map(str, labels.tolist())) + "\n")
 
     n_stuff = sum(1 for inst in scene.instances if CLASSES[inst["class_id"]] in STUFF_CLASSES)
+    small = [inst for inst in scene.instances if CLASSES[inst["class_id"]] in SMALL_CLASSES]
+    # mean GT pixel area of each small thing over the frames it appears in (what eval's size buckets use)
+    small_area = {inst["name"]: round(float(area[inst["id"]] / seen[inst["id"]]), 1) if seen[inst["id"]] else 0.0
+                  for inst in small}
     summary = {
         "output": str(output),
         "frames": int(frames),
         "width": int(width),
         "height": int(height),
         "seed": int(seed),
+        "layout": layout,
         "objects": scene.num_instances,
         "things": scene.num_instances - n_stuff,
         "stuff": n_stuff,
-        "classes": len(CLASSES),
+        "small_things": len(small),
+        "classes": len(classes),
         "masks_per_frame_mean": float(np.mean(stats["masks"])) if frames else 0.0,
         "gt_instances_per_frame_mean": float(np.mean(stats["gt"])) if frames else 0.0,
         "unlabeled_pixel_frac_mean": float(np.mean(stats["unlabeled"])) if frames else 0.0,
@@ -1149,6 +1317,7 @@ def generate_scene(
         "semantic_confusions": stats["confusions"],
         "min_views_per_object": int(seen[1:].min()) if frames else 0,
         "points": int(len(xyz)),
+        "small_thing_mean_area_px": small_area,
         "noise": asdict(noise),
         "seconds": round(time.time() - t0, 3),
     }

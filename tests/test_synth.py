@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cues3d_ns.synth import CLASSES, SegmenterNoise, build_scene, generate_scene, simulate_segmenter
+from cues3d_ns.synth import (BASIC_CLASSES, CLASSES, SMALL_CLASSES, SegmenterNoise, build_scene, camera_poses,
+                              generate_scene, simulate_segmenter)
 
 FRAMES, W, H = 8, 64, 48
 
@@ -223,13 +224,18 @@ def test_look_alike_chairs(scene_dir):
     assert max(together) >= 2
 
 
-def test_scene_objects_do_not_intersect():
-    scene = build_scene()  # also self-checks
+@pytest.mark.parametrize("layout, things", [("tabletop", 18 + 16), ("basic", 18)])
+def test_scene_objects_do_not_intersect(layout, things):
+    scene = build_scene(layout)  # also self-checks
     inst = scene.box_instance
     ov = np.all(np.minimum(scene.hi[:, None], scene.hi[None]) - np.maximum(scene.lo[:, None], scene.lo[None]) > 1e-6,
                 axis=-1)
     assert not np.any(ov & (inst[:, None] != inst[None]))
-    assert 15 <= sum(scene.instance_class[1:] > 3) <= 20  # thing instances
+    assert sum(scene.instance_class[1:] > 3) == things  # thing instances
+    # the camera loop stays in free space, 10 cm away from every box (cast_rays needs origins outside all boxes)
+    for c2w in camera_poses(100):
+        eye = c2w[:3, 3]
+        assert not np.any(np.all((eye >= scene.lo - 0.1) & (eye <= scene.hi + 0.1), axis=-1))
 
 
 def test_point_cloud_and_labels(scene_dir):
@@ -263,3 +269,145 @@ def test_output_dir_guard(tmp_path):
     generate_scene(out, frames=3, width=16, height=12, progress=False)
     generate_scene(out, frames=2, width=16, height=12, progress=False)  # re-running over our own output is fine
     assert len(list((out / "images").glob("*.png"))) == 2
+
+
+# ---------------------------------------------------------------------------------------------- layouts
+def _fingerprint(scene) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in (scene.lo, scene.hi, scene.local_lo, scene.local_hi, scene.box_rot, scene.box_origin):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    for a in (scene.box_instance, scene.box_material, scene.instance_class):
+        h.update(np.ascontiguousarray(a, dtype=np.int64).tobytes())
+    h.update(json.dumps([scene.material_names, scene.instances], sort_keys=True).encode())
+    return h.hexdigest()
+
+
+# build_scene() of the synth module before the tabletop layout existed (commit ca222d3), hashed as above
+OLD_SCENE_SHA256 = "fdab5164528e78ed8bffe9b32c304e10dcb65d1ccca7197cb3c528e6efaf784c"
+
+
+def test_basic_layout_is_the_old_scene(tmp_path):
+    """--layout basic is exactly the room the README's older figures were measured on: same boxes, materials,
+    instance ids and names, 24 objects (6 stuff slabs + 18 furniture), and the old 14-class list on disk."""
+    scene = build_scene("basic")
+    assert scene.num_instances == 24 and len(scene.lo) == 76
+    assert sum(CLASSES[c] in ("wall", "floor", "ceiling") for c in scene.instance_class[1:]) == 6
+    assert _fingerprint(scene) == OLD_SCENE_SHA256
+    assert BASIC_CLASSES == ("unlabeled", "wall", "floor", "ceiling", "chair", "table", "bed", "sofa", "cabinet",
+                             "bookshelf", "lamp", "box", "picture", "door")
+    assert CLASSES[: len(BASIC_CLASSES)] == BASIC_CLASSES  # new classes are appended: old ids are unchanged
+    # the tabletop layout is the basic one plus the small things (the furniture keeps its ids and boxes)
+    top = build_scene()
+    assert top.instances[:24] == scene.instances
+    out = tmp_path / "basic"
+    summary = generate_scene(out, frames=2, width=32, height=24, progress=False, layout="basic")
+    assert (summary["objects"], summary["things"], summary["small_things"], summary["classes"]) == (24, 18, 0, 14)
+    assert (out / "classes.txt").read_text().splitlines() == list(BASIC_CLASSES)
+    assert [c["name"] for c in json.loads((out / "gt" / "classes.json").read_text())] == list(BASIC_CLASSES)
+    assert json.loads((out / "transforms.json").read_text())["cues3d_synth"]["layout"] == "basic"
+    assert len(json.loads((out / "gt" / "instances.json").read_text())) == 24
+    with pytest.raises(ValueError, match="unknown synth layout"):
+        build_scene("kitchen")
+
+
+SMALL_W, SMALL_H, SMALL_FRAMES = 160, 120, 20  # the demo's resolution; every 5th view of its 100-frame loop
+
+
+@pytest.fixture(scope="module")
+def tabletop_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tabletop") / "scene"
+    generate_scene(out, frames=SMALL_FRAMES, width=SMALL_W, height=SMALL_H, progress=False)
+    return out
+
+
+def test_small_things_have_gt_in_every_map(tabletop_dir):
+    """Every small thing of the default layout: in instances.json with its own class, in the GT instance maps of
+    some frames with a mean area of ~20-200 px at 160x120 (some under 100 px), its class under it in gt/semantic,
+    its depth on its own boxes, its points in points.ply / mesh.ply with its class."""
+    d = tabletop_dir
+    meta = json.loads((d / "transforms.json").read_text())
+    assert meta["cues3d_synth"]["layout"] == "tabletop"
+    classes = json.loads((d / "gt" / "classes.json").read_text())
+    assert [c["name"] for c in classes] == list(CLASSES) == (d / "classes.txt").read_text().splitlines()
+    assert all(not c["stuff"] and "benchmark_id" not in c for c in classes if c["name"] in SMALL_CLASSES)
+    inst = json.loads((d / "gt" / "instances.json").read_text())
+    small = [o for o in inst if CLASSES[o["class_id"]] in SMALL_CLASSES]
+    assert len(small) == 16 and len(inst) == 40
+    assert {CLASSES[o["class_id"]] for o in small} == set(SMALL_CLASSES)
+    # look-alikes: the same template at several places (the mugs, the teddies, ...)
+    templates = [o["template"] for o in small]
+    assert templates.count("mug") == 3 and templates.count("teddy") == 3 and templates.count("bottle") == 2
+
+    u, v = np.meshgrid(np.arange(SMALL_W) + 0.5, np.arange(SMALL_H) + 0.5)
+    dirs = np.stack([(u - meta["cx"]) / meta["fl_x"], -(v - meta["cy"]) / meta["fl_y"], -np.ones_like(u)], -1)
+    area = {o["id"]: [] for o in small}
+    for i, fr in enumerate(meta["frames"]):
+        name = f"frame_{i:05d}.png"
+        gi = _gt_inst(d, i)
+        gs = _read(d / "gt" / "semantic" / name)
+        z = _read(d / "gt" / "depth" / name).astype(np.float64) / 1000.0
+        c2w = np.array(fr["transform_matrix"])
+        for o in small:
+            sel = gi == o["id"]
+            if not sel.any():
+                continue
+            area[o["id"]].append(int(sel.sum()))
+            assert np.all(gs[sel] == o["class_id"]), (o["name"], name)
+            pts = (dirs[sel] * z[sel][:, None]) @ c2w[:3, :3].T + c2w[:3, 3]
+            assert _dist_to_boxes(pts, o["boxes"]).max() < 0.01, (o["name"], name)
+    mean = {o["name"]: np.mean(area[o["id"]]) if area[o["id"]] else 0.0 for o in small}
+    assert all(len(a) >= 2 for a in area.values()), mean  # each seen in several views
+    assert all(15 <= m <= 300 for m in mean.values()), mean
+    assert sum(m < 100 for m in mean.values()) >= 4 and sum(m >= 100 for m in mean.values()) >= 4, mean
+    summary = json.loads((d / "gt" / "segmenter_events.json").read_text())["summary"]
+    assert summary["small_things"] == 16 and summary["objects"] == 40
+    assert summary["small_thing_mean_area_px"] == pytest.approx(mean, abs=0.06)
+
+    v_ = _read_ply(d / "gt" / "points.ply")
+    xyz = np.stack([v_["x"], v_["y"], v_["z"]], 1).astype(np.float64)
+    from cues3d_ns.superpoints import read_mesh
+
+    mxyz, tri = read_mesh(d / "gt" / "mesh.ply")
+    np.testing.assert_array_equal(mxyz, xyz.astype(np.float32))
+    in_tri = np.bincount(tri.ravel(), minlength=len(xyz)) > 0
+    for o in small:
+        sel = v_["instance"] == o["id"]
+        assert sel.sum() >= 5, o["name"]
+        assert np.all(v_["semantic"][sel] == o["class_id"])
+        assert _dist_to_boxes(xyz[sel], o["boxes"]).max() < 1e-3
+        assert in_tri[sel].any(), o["name"]
+
+
+def test_small_things_go_through_the_simulated_segmenters(tabletop_dir):
+    """The simulated instance and semantic segmenters treat the small things as any other object: they get masks
+    of their own in most views where they are large enough, are sometimes dropped (small masks more often),
+    merged with their neighbours, and sometimes get a confused class."""
+    d = tabletop_dir
+    inst = json.loads((d / "gt" / "instances.json").read_text())
+    small = {o["id"]: o for o in inst if CLASSES[o["class_id"]] in SMALL_CLASSES}
+    found, seen, right_class = 0, 0, []
+    for i in range(SMALL_FRAMES):
+        name = f"frame_{i:05d}.png"
+        gi = _gt_inst(d, i)
+        sim = _read(d / "instances" / name).astype(np.int64)
+        sem = _read(d / "semantics" / name)
+        for gid, o in small.items():
+            sel = gi == gid
+            if sel.sum() < 60:
+                continue
+            seen += 1
+            ids, counts = np.unique(sim[sel], return_counts=True)
+            k = counts.argmax()
+            if ids[k] > 0 and counts[k] / sel.sum() > 0.5 and (gi[sim == ids[k]] == gid).mean() > 0.5:
+                found += 1  # a mask that is mostly this thing
+            lab = sel & (sem > 0)
+            if lab.any():
+                right_class.append((sem[lab] == o["class_id"]).mean())
+    assert seen >= 20 and found / seen > 0.5, (found, seen)
+    assert 0.6 < np.mean(right_class) < 1.0
+    ev = json.loads((d / "gt" / "segmenter_events.json").read_text())["frames"]
+    assert any(g in small for f in ev for g in f["drops"])
+    assert any(c[1] in SMALL_CLASSES for f in ev for c in f["confusions"])
+    assert any(a in small or b in small for f in ev for a, b in f["merges"])
