@@ -46,7 +46,7 @@ def scenes(tmp_path_factory):
     root = tmp_path_factory.mktemp("scenes")
     for seed in range(3):
         proc = run([BIN / "cues3d", "synth", "--output", root / f"room{seed}", "--frames", "12", "--width", "64",
-                    "--height", "48", "--seed", seed])
+                    "--height", "48", "--seed", seed, "--layout", "basic"])  # rfw maps its classes
         assert proc.returncode == 0, proc.stderr[-2000:]
     bad = sorted((root / "room2" / "instances").glob("*.png"))[3]
     cv2.imwrite(str(bad), np.zeros((48, 64, 3), np.uint8))  # RGB instead of a label map

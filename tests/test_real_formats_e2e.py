@@ -88,7 +88,8 @@ def _assert_same_partition(got: np.ndarray, expected: np.ndarray, what: str) -> 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth")
-    run([BIN / "cues3d", "synth", "--output", out, "--frames", "12", "--width", "64", "--height", "48"])
+    run([BIN / "cues3d", "synth", "--output", out, "--frames", "12", "--width", "64", "--height", "48",
+         "--layout", "basic"])  # the classes real_format_writers maps to each dataset's labels
     return rfw.load_synth(out)
 
 
@@ -200,7 +201,7 @@ def test_convert_round_trips_cameras(converted, synth):
     # Geometry, not just numbers: rendering the room with the converted camera gives the converted image.
     from cues3d_ns.synth import build_scene, render_frame
 
-    scene = build_scene()
+    scene = build_scene("basic")  # the fixture's layout
     shifts, errors = [], []
     for f in meta["frames"]:
         img = _read(dst / f["file_path"])[..., :3].astype(np.float32).mean(-1)

@@ -30,7 +30,7 @@ def raw(tmp_path_factory):
     from cues3d_ns.synth import generate_scene
 
     out = tmp_path_factory.mktemp("synth")
-    generate_scene(out, frames=12, width=64, height=48, progress=False)
+    generate_scene(out, frames=12, width=64, height=48, progress=False, layout="basic")  # the classes rfw maps
     synth = rfw.load_synth(out)
     return synth, rfw.write_scannet(synth, tmp_path_factory.mktemp("raw"))
 
