@@ -19,7 +19,11 @@ in ``docs/reference-notes.md`` section 3:
 * **Semantic mIoU / mAcc** -- :func:`confusion_matrix`, :func:`semantic_scores`: one confusion
   matrix over all evaluated pixels (2D) or points (3D), class means over the classes present in
   the ground truth (reference notes; see :func:`semantic_scores` for how this differs from Panoptic
-  Lifting's own mIoU helper).
+  Lifting's own mIoU helper).  :func:`per_class_iou_table` sets two such matrices side by side per
+  class (e.g. the voted semantic renders vs the 2D semantic maps they were voted from).
+* **Instance recall by size** -- :func:`instance_recall_by_size` (not a paper metric; issue 17): the
+  fraction of GT thing instances matched by a predicted instance at IoU > 0.5, pixels pooled over
+  the frames as PQ^scene pools them, bucketed by each GT instance's mean pixel area.
 
 ARI / NMI for mask groupings live in :mod:`cues3d_ns.grouping_metrics`.
 """
@@ -33,8 +37,11 @@ from typing import Dict, List, Mapping, Optional, Sequence, Set, Union
 import numpy as np
 
 __all__ = [
+    "RECALL_SIZE_EDGES",
     "SCANNET_OVERLAPS",
     "confusion_matrix",
+    "instance_recall_by_size",
+    "per_class_iou_table",
     "panoptic_quality_scene",
     "scannet_instance_ap",
     "scannet_instance_ap_scenes",
@@ -673,4 +680,168 @@ def semantic_scores(conf: np.ndarray, ignore: Optional[int] = 0) -> dict:
         "iou": iou,
         "acc": acc,
         "present": present,
+    }
+
+
+def per_class_iou_table(conf: np.ndarray, conf_input: Optional[np.ndarray] = None,
+                        names: Optional[Mapping[int, str]] = None, ignore: Optional[int] = 0) -> dict:
+    """Per-class IoU of a prediction and, optionally, of a second one scored on the same pixels (the input maps).
+
+    ``conf`` and ``conf_input`` are accumulated :func:`confusion_matrix` results (rows GT, columns
+    prediction) over the *same* evaluated pixels.  A row per class present in the GT (row sum > 0,
+    ``ignore`` left out), keyed by ``names[class]`` (default: the id as a string), in class-id order:
+    ``{"class_id", "gt_pixels", "iou", "iou_input", "iou_delta"}`` (``iou - iou_input``; the two
+    input keys only with ``conf_input``).  Also ``miou`` / ``miou_input`` -- the means of those rows,
+    i.e. exactly :func:`semantic_scores`' ``miou`` of each matrix.
+    """
+    conf = np.asarray(conf, dtype=np.int64)
+    sc = semantic_scores(conf, ignore=ignore)
+    sc_in = None
+    if conf_input is not None:
+        conf_input = np.asarray(conf_input, dtype=np.int64)
+        if conf_input.shape != conf.shape:
+            raise ValueError(f"confusion matrices differ in shape: {conf.shape} vs {conf_input.shape}")
+        if not np.array_equal(conf.sum(axis=1), conf_input.sum(axis=1)):
+            raise ValueError("the two confusion matrices were not accumulated over the same GT pixels")
+        sc_in = semantic_scores(conf_input, ignore=ignore)
+    gt_pixels = conf.sum(axis=1)
+    rows = {}
+    for c in np.flatnonzero(sc["present"]).tolist():
+        row = {"class_id": int(c), "gt_pixels": int(gt_pixels[c]), "iou": float(sc["iou"][c])}
+        if sc_in is not None:
+            row["iou_input"] = float(sc_in["iou"][c])
+            row["iou_delta"] = row["iou"] - row["iou_input"]
+        rows[str(names.get(c, c)) if names is not None else str(c)] = row
+    out = {"miou": sc["miou"], "per_class": rows}
+    if sc_in is not None:
+        out["miou_input"] = sc_in["miou"]
+    return out
+
+
+RECALL_SIZE_EDGES = (100, 500, 2000)
+"""Default bucket edges (pixels) of :func:`instance_recall_by_size`: <100, 100-500, 500-2000, >=2000."""
+
+
+def _bucket_key(lo: Optional[float], hi: Optional[float]) -> str:
+    """``lt100``, ``100_500``, ``ge2000``: a bucket's name, usable in a flat JSON key."""
+    if lo is None:
+        return f"lt{hi:g}"
+    if hi is None:
+        return f"ge{lo:g}"
+    return f"{lo:g}_{hi:g}"
+
+
+def instance_recall_by_size(
+    pred_inst: Union[Sequence[np.ndarray], np.ndarray],
+    gt_inst: Union[Sequence[np.ndarray], np.ndarray],
+    gt_sem: Union[Sequence[np.ndarray], np.ndarray],
+    thing_classes: Set[int],
+    edges: Sequence[float] = RECALL_SIZE_EDGES,
+    split: Optional[float] = 500,
+    iou_threshold: float = 0.5,
+    void_class: int = 0,
+) -> dict:
+    """Recall of GT thing instances by their size in the images: how many a predicted instance recovers.
+
+    Args:
+        pred_inst, gt_inst, gt_sem: per frame, predicted instance ids, GT instance ids and GT classes
+            (any shape; a single array is one frame).  Instance ids must be consistent across frames,
+            as for :func:`panoptic_quality_scene`.  Predicted id 0 is "no instance".
+        thing_classes: the GT classes whose instances are counted (stuff is not).
+        edges: increasing bucket edges in pixels; buckets are ``[0, e0)``, ``[e0, e1)``, ...,
+            ``[e_last, inf)``.
+        split: one more pair of summary buckets, ``< split`` and ``>= split`` (None: none).
+        iou_threshold: a GT instance is matched when some predicted instance has IoU > this (strict).
+
+    Protocol (the matching of :func:`panoptic_quality_scene`, class-agnostic):
+
+    1. Pool the pixels of all frames; drop the pixels whose GT class is ``void_class``.
+    2. A GT instance is a non-zero GT id on pixels of a thing class.  Its size is its **mean pixel
+       area over the frames it appears in** (total pixels / number of frames with at least one).
+    3. IoU of a GT instance and a predicted instance (id > 0) over the pooled pixels: intersection /
+       (GT pixels + predicted pixels - intersection).  The predicted instance's pixels on stuff or on
+       other instances count in its area, and the GT instance's pixels predicted 0 in the GT area (as
+       PQ^scene counts them by default).  IoU > 0.5 makes the match unique, so no assignment is needed.
+
+    Returns ``{"iou_threshold", "frames", "things", "matched", "recall", "buckets": [{"key", "lo", "hi",
+    "things", "matched", "recall"}, ...], "split": [the two summary buckets] or [], "instances": [{"id",
+    "class_id", "frames", "mean_area", "iou", "pred_id", "matched"}, ...]}`` (recall NaN for an empty
+    bucket; ``pred_id`` is the predicted instance of highest IoU, 0 when none overlaps).
+    """
+    pi, gi, gs = (_pool(x, n) for x, n in ((pred_inst, "pred_inst"), (gt_inst, "gt_inst"), (gt_sem, "gt_sem")))
+    if not (pi.shape == gi.shape == gs.shape):
+        raise ValueError(f"pooled sizes differ: pred_inst {pi.shape}, gt_inst {gi.shape}, gt_sem {gs.shape}")
+    frames = [gt_inst] if isinstance(gt_inst, np.ndarray) else list(gt_inst)
+    frame_of = np.concatenate([np.full(np.asarray(f).size, k, dtype=np.int64) for k, f in enumerate(frames)])
+    edges = [float(e) for e in edges]
+    if any(b <= a for a, b in zip(edges, edges[1:])) or any(e <= 0 for e in edges):
+        raise ValueError(f"bucket edges must be positive and increasing, got {edges}")
+
+    keep = gs != void_class
+    pi, gi, gs, frame_of = pi[keep], gi[keep], gs[keep], frame_of[keep]
+    things = np.isin(gs, np.asarray(sorted({int(c) for c in thing_classes}), dtype=np.int64))
+    g = np.where(things & (gi != 0), gi, 0)  # GT thing instance per pixel, 0 = none
+
+    ids, g_idx = np.unique(g, return_inverse=True)
+    g_idx = g_idx.reshape(-1)
+    has_zero = ids.size > 0 and ids[0] == 0
+    if has_zero:
+        ids, g_idx = ids[1:], g_idx - 1  # -1 = no GT thing
+    n = len(ids)
+    on = g_idx >= 0
+    gt_area = np.bincount(g_idx[on], minlength=n)
+    n_frames = np.zeros(n, dtype=np.int64)
+    if n:
+        fk = np.unique(g_idx[on] * len(frames) + frame_of[on])
+        n_frames = np.bincount(fk // len(frames), minlength=n)
+    mean_area = gt_area / np.maximum(n_frames, 1)
+    cls = np.zeros(n, dtype=np.int64)
+    cls[g_idx[on]] = gs[on]  # one class per GT instance id (the last written wins on inconsistent data)
+
+    p_ids, p_idx = np.unique(pi, return_inverse=True)
+    p_idx = p_idx.reshape(-1)
+    pred_area = np.bincount(p_idx, minlength=len(p_ids))
+    best_iou = np.zeros(n)
+    best_pred = np.zeros(n, dtype=np.int64)
+    sel = on & (pi != 0)
+    if sel.any():
+        pairs, inter = np.unique(g_idx[sel] * len(p_ids) + p_idx[sel], return_counts=True)
+        gg, pp = pairs // len(p_ids), pairs % len(p_ids)
+        iou = inter / (gt_area[gg] + pred_area[pp] - inter)
+        # per GT the highest IoU (ties: the smaller predicted id): sort by GT, IoU, -id and take each GT's last
+        order = np.lexsort((-p_ids[pp], iou, gg))
+        last = np.ones(len(order), dtype=bool)
+        last[:-1] = gg[order][1:] != gg[order][:-1]
+        win = order[last]
+        best_iou[gg[win]] = iou[win]
+        best_pred[gg[win]] = p_ids[pp[win]]
+    matched = best_iou > iou_threshold
+
+    def bucket(lo: Optional[float], hi: Optional[float]) -> dict:
+        inside = np.ones(n, dtype=bool)
+        if lo is not None:
+            inside &= mean_area >= lo
+        if hi is not None:
+            inside &= mean_area < hi
+        k = int(inside.sum())
+        m = int((matched & inside).sum())
+        return {"key": _bucket_key(lo, hi), "lo": lo, "hi": hi, "things": k, "matched": m,
+                "recall": m / k if k else math.nan}
+
+    bounds = [None] + edges + [None]
+    buckets = [bucket(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:])]
+    summary = [bucket(None, float(split)), bucket(float(split), None)] if split is not None else []
+    return {
+        "iou_threshold": float(iou_threshold),
+        "frames": len(frames),
+        "things": int(n),
+        "matched": int(matched.sum()),
+        "recall": float(matched.mean()) if n else math.nan,
+        "buckets": buckets,
+        "split": summary,
+        "instances": [
+            {"id": int(ids[j]), "class_id": int(cls[j]), "frames": int(n_frames[j]), "mean_area": float(mean_area[j]),
+             "iou": float(best_iou[j]), "pred_id": int(best_pred[j]), "matched": bool(matched[j])}
+            for j in range(n)
+        ],
     }

@@ -12,7 +12,9 @@ import pytest
 from cues3d_ns.metrics import (
     SCANNET_OVERLAPS,
     confusion_matrix,
+    instance_recall_by_size,
     panoptic_quality_scene,
+    per_class_iou_table,
     scannet_instance_ap,
     scannet_instance_ap_scenes,
     semantic_scores,
@@ -446,3 +448,98 @@ def test_semantic_one_matrix_and_only_gt_classes():
     assert np.array_equal(acc, confusion_matrix(allp, allg, 4))
     with pytest.raises(ValueError):
         confusion_matrix(np.array([5]), np.array([1]), 4)
+
+
+# ------------------------------------------------------------------ per-class 2D table (voted vs input)
+
+
+def test_per_class_iou_table_voted_vs_input_hand_computed():
+    gt = np.array([1, 1, 1, 2, 2, 0])
+    voted = np.array([1, 1, 2, 2, 2, 1])
+    inp = np.array([1, 2, 2, 2, 0, 1])
+    conf = confusion_matrix(voted, gt, 4)
+    conf_in = confusion_matrix(inp, gt, 4)
+    t = per_class_iou_table(conf, conf_in, names={1: "wall", 2: "cup"})
+    # the last pixel is GT 0: not evaluated.  Class 3 occurs nowhere: no row.
+    # voted: wall TP 2, GT 3, predicted 2 -> 2 / (3 + 2 - 2) = 2/3; cup TP 2, GT 2, predicted 3 -> 2/3
+    # input: wall TP 1, GT 3, predicted 1 -> 1/3; cup TP 1, GT 2, predicted 3 (two on wall, one on cup; the 0
+    #        on the second cup pixel is a miss) -> 1 / (2 + 3 - 1) = 1/4
+    assert list(t["per_class"]) == ["wall", "cup"]
+    wall, cup = t["per_class"]["wall"], t["per_class"]["cup"]
+    assert (wall["class_id"], wall["gt_pixels"], cup["class_id"], cup["gt_pixels"]) == (1, 3, 2, 2)
+    assert wall["iou"] == pytest.approx(2 / 3) and cup["iou"] == pytest.approx(2 / 3)
+    assert wall["iou_input"] == pytest.approx(1 / 3) and cup["iou_input"] == pytest.approx(1 / 4)
+    assert wall["iou_delta"] == pytest.approx(1 / 3) and cup["iou_delta"] == pytest.approx(5 / 12)
+    assert t["miou"] == pytest.approx(2 / 3) and t["miou_input"] == pytest.approx(7 / 24)
+    assert t["miou"] == pytest.approx(semantic_scores(conf)["miou"])  # the same mean as the 2D row's mIoU
+    # without input maps: the prediction's columns only; names default to the class id
+    alone = per_class_iou_table(conf)
+    assert list(alone["per_class"]) == ["1", "2"] and "iou_input" not in alone["per_class"]["1"]
+    assert "miou_input" not in alone
+    with pytest.raises(ValueError, match="same GT pixels"):
+        per_class_iou_table(conf, confusion_matrix(inp[:5], gt[:5] * 0 + 1, 4))
+
+
+# ------------------------------------------------------------------ instance recall by size
+
+
+def _recall_case():
+    # frame A (10 px): GT thing 7 on 0-3, GT thing 8 on 4-5, wall (stuff, id 1) on 6-8, GT void on 9
+    gs_a = np.array([5, 5, 5, 5, 5, 5, 1, 1, 1, 0])
+    gi_a = np.array([7, 7, 7, 7, 8, 8, 1, 1, 1, 0])
+    pi_a = np.array([20, 20, 20, 21, 0, 22, 23, 23, 23, 20])
+    # frame B (6 px): GT thing 7 on 0-1, GT thing 9 on 2, wall on 3-5
+    gs_b = np.array([5, 5, 5, 1, 1, 1])
+    gi_b = np.array([7, 7, 9, 1, 1, 1])
+    pi_b = np.array([20, 20, 22, 23, 23, 23])
+    return [pi_a, pi_b], [gi_a, gi_b], [gs_a, gs_b]
+
+
+def test_instance_recall_by_size_hand_computed():
+    pred, gi, gs = _recall_case()
+    r = instance_recall_by_size(pred, gi, gs, thing_classes={5}, edges=(2, 3), split=2.5)
+    # GT 7: 4 + 2 = 6 px over 2 frames -> mean area 3.  Prediction 20: 3 + 2 px (its pixel on GT void is dropped)
+    #       = 5, all on GT 7 -> IoU 5 / (6 + 5 - 5) = 5/6 > 0.5: matched (with the void pixel it would be 5/7).
+    # GT 8: 2 px in 1 frame -> mean 2.  Prediction 22: A5 + B2 = 2 px, 1 on GT 8 -> IoU 1 / (2 + 2 - 1) = 1/3;
+    #       its pixel predicted 0 stays in the GT area (1/2 otherwise): not matched.
+    # GT 9: 1 px -> mean 1.  Prediction 22: IoU 1 / (1 + 2 - 1) = 1/2, not > 0.5: not matched.
+    # The wall (stuff) is not counted.
+    assert (r["things"], r["matched"], r["frames"]) == (3, 1, 2) and r["recall"] == pytest.approx(1 / 3)
+    inst = {d["id"]: d for d in r["instances"]}
+    assert sorted(inst) == [7, 8, 9]
+    assert (inst[7]["frames"], inst[7]["mean_area"], inst[7]["pred_id"], inst[7]["matched"]) == (2, 3.0, 20, True)
+    assert inst[7]["iou"] == pytest.approx(5 / 6) and inst[7]["class_id"] == 5
+    assert (inst[8]["mean_area"], inst[8]["pred_id"], inst[8]["matched"]) == (2.0, 22, False)
+    assert inst[8]["iou"] == pytest.approx(1 / 3) and inst[9]["iou"] == pytest.approx(1 / 2)
+    # buckets [0, 2) = {9}, [2, 3) = {8}, [3, inf) = {7}; summary < 2.5 = {8, 9}, >= 2.5 = {7}
+    b = [(x["key"], x["things"], x["matched"]) for x in r["buckets"]]
+    assert b == [("lt2", 1, 0), ("2_3", 1, 0), ("ge3", 1, 1)]
+    assert [x["recall"] for x in r["buckets"]] == [0.0, 0.0, 1.0]
+    assert [(x["key"], x["things"], x["matched"], x["recall"]) for x in r["split"]] == [("lt2.5", 2, 0, 0.0),
+                                                                                       ("ge2.5", 1, 1, 1.0)]
+    # a lower threshold matches GT 9 (IoU 1/2); the strict test keeps IoU == threshold out
+    assert instance_recall_by_size(pred, gi, gs, {5}, edges=(2, 3), iou_threshold=0.4)["matched"] == 2
+    # default buckets: <100, 100-500, 500-2000, >=2000 and the <500 / >=500 summary; empty buckets: NaN
+    d = instance_recall_by_size(pred, gi, gs, {5})
+    assert [x["key"] for x in d["buckets"]] == ["lt100", "100_500", "500_2000", "ge2000"]
+    assert [x["key"] for x in d["split"]] == ["lt500", "ge500"]
+    assert d["buckets"][0]["things"] == 3 and math.isnan(d["buckets"][1]["recall"])
+
+
+def test_instance_recall_ties_frames_and_errors():
+    # two predictions cover half of GT 10 each: IoU 1/2 for both -> not matched, the smaller id reported
+    r = instance_recall_by_size(np.array([31, 31, 30, 30]), np.array([10, 10, 10, 10]), np.full(4, 5), {5})
+    assert r["instances"][0]["pred_id"] == 30 and r["instances"][0]["iou"] == pytest.approx(0.5)
+    assert r["matched"] == 0
+    # 2D frames of different sizes; a thing seen in one frame of three has the area of that frame
+    gi = [np.zeros((2, 2), int), np.full((3, 3), 4), np.zeros((1, 2), int)]
+    gs = [np.ones((2, 2), int), np.full((3, 3), 5), np.ones((1, 2), int)]
+    pred = [np.zeros((2, 2), int), np.full((3, 3), 9), np.zeros((1, 2), int)]
+    r = instance_recall_by_size(pred, gi, gs, {5})
+    assert r["instances"][0]["mean_area"] == 9.0 and r["instances"][0]["frames"] == 1 and r["recall"] == 1.0
+    empty = instance_recall_by_size(pred, gi, gs, {6})  # no thing of that class
+    assert empty["things"] == 0 and math.isnan(empty["recall"]) and empty["instances"] == []
+    with pytest.raises(ValueError, match="pooled sizes differ"):
+        instance_recall_by_size([np.zeros(3)], [np.zeros(4)], [np.zeros(4)], {5})
+    with pytest.raises(ValueError, match="increasing"):
+        instance_recall_by_size(pred, gi, gs, {5}, edges=(500, 100))
