@@ -25,11 +25,20 @@ every instance confidence 1, which makes AP equal to R·(1 + P)/2; ``--constant-
 Grouping (paper Tab. 7): ARI / NMI of the phase-2 mask grouping before and after disambiguation (from the run's
 ``phase2_summary.json``).
 
-JSON written (flat rows a multi-scene summary can pool): ``"2d"``, ``"2d_input_semantics"``, ``"grouping"`` and
-one section per 3D protocol, named by :func:`section_name` -- ``"3d"`` (rendered), ``"3d_superpoints"``,
-``"3d_sensor_depth"``, ``"3d_sensor_depth_superpoints"`` -- each with ``"protocol"`` and ``"superpoints"`` fields
-and numbers only otherwise (``"per_class"``, with ``--per-class``, is the one nested table: class name -> AP).
-NaN (a metric without data) is written as ``null``.
+Small objects (issue 17): ``"2d_per_class"`` sets, per GT class of the held-out frames, the IoU of the predicted
+(voted, rendered) semantic maps beside the IoU of the 2D semantic maps the run was trained with (``semantics/``,
+the same frames and pixels) and the class's GT pixel count; ``"2d_instance_recall"`` is the fraction of GT thing
+instances matched by a predicted instance at IoU > 0.5 (pixels pooled over the held-out frames, as PQ^scene
+matches), by the GT instance's mean pixel area over the held-out frames it appears in (<100, 100-500, 500-2000,
+>=2000 px, and <500 / >=500), with one entry per GT instance in its ``"instances"`` list.
+
+JSON written (flat rows a multi-scene summary can pool): ``"2d"``, ``"2d_input_semantics"``, ``"2d_per_class"``,
+``"2d_instance_recall"``, ``"grouping"`` and one section per 3D protocol, named by :func:`section_name` --
+``"3d"`` (rendered), ``"3d_superpoints"``, ``"3d_sensor_depth"``, ``"3d_sensor_depth_superpoints"`` -- each with
+``"protocol"`` and ``"superpoints"`` fields and numbers only otherwise (``"per_class"``, with ``--per-class``, is the
+nested table of a 3D row: class name -> AP; ``2d_per_class`` has one too, class name -> IoU; the recall row's
+``"instances"`` is a list, which ``cues3d eval-summary`` leaves out). NaN (a metric without data) is written as
+``null``.
 
 This module imports no nerfstudio at module level: the protocols are tested from label maps alone.
 """
@@ -383,6 +392,57 @@ def score_2d(pred_sem: List[np.ndarray], pred_inst: List[np.ndarray], gt_sem: Li
             "miou": sem["miou"], "macc": sem["macc"], "pq_pred_void_is_class": bool(pred_void_is_class)}
 
 
+def score_2d_per_class(pred_sem: List[np.ndarray], gt_sem: List[np.ndarray], classes: List[Dict],
+                       input_sem: Optional[List[np.ndarray]] = None) -> Dict:
+    """Per GT class: IoU of the predicted semantic maps and (with ``input_sem``, the 2D semantic maps the run was
+    trained with, same frames) of the input maps, and the class's GT pixel count (:func:`metrics.per_class_iou_table`).
+    ``miou`` is the ``2d`` row's mIoU, ``miou_input`` the ``2d_input_semantics`` one."""
+    num_classes = max(int(c["id"]) for c in classes) + 1
+    conf = sum(metrics.confusion_matrix(p.ravel(), g.ravel(), num_classes) for p, g in zip(pred_sem, gt_sem))
+    conf_in = None
+    if input_sem is not None:
+        conf_in = sum(metrics.confusion_matrix(p.ravel(), g.ravel(), num_classes) for p, g in zip(input_sem, gt_sem))
+    table = metrics.per_class_iou_table(conf, conf_in, class_names(classes))
+    row = {"frames": len(pred_sem), "miou": table["miou"]}
+    if conf_in is not None:
+        row["miou_input"] = table["miou_input"]
+    row["per_class"] = table["per_class"]
+    return row
+
+
+def score_instance_recall(pred_inst: List[np.ndarray], gt_inst: List[np.ndarray], gt_sem: List[np.ndarray],
+                          classes: List[Dict], instance_names: Optional[Dict[int, str]] = None,
+                          edges: Sequence[float] = metrics.RECALL_SIZE_EDGES, split: float = 500) -> Dict:
+    """Instance recall by size (:func:`metrics.instance_recall_by_size`) as one flat row: ``recall``, then
+    ``things_<bucket>`` / ``recall_<bucket>`` per size bucket (``lt100``, ``100_500``, ``500_2000``, ``ge2000``,
+    ``lt500``, ``ge500``), and ``instances``: per GT thing its mean area, best IoU and whether it is matched."""
+    thing_ids = {int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")}
+    names = class_names(classes)
+    r = metrics.instance_recall_by_size(pred_inst, gt_inst, gt_sem, thing_ids, edges=edges, split=split)
+    row = {k: r[k] for k in ("frames", "iou_threshold", "things", "matched", "recall")}
+    for b in r["buckets"] + r["split"]:
+        row[f"things_{b['key']}"] = b["things"]
+        row[f"matched_{b['key']}"] = b["matched"]
+        row[f"recall_{b['key']}"] = b["recall"]
+    instance_names = instance_names or {}
+    row["instances"] = []
+    for d in r["instances"]:
+        entry = {"id": d["id"], "name": instance_names.get(d["id"], str(d["id"])),
+                 "class": names.get(d["class_id"], str(d["class_id"])), "frames": d["frames"],
+                 "mean_area": round(d["mean_area"], 1), "iou": d["iou"], "matched": d["matched"]}
+        row["instances"].append(entry)
+    return row
+
+
+def read_gt_instance_names(gt: Path) -> Dict[int, str]:
+    """GT instance id -> name from ``GT/instances.json`` (synth: ``name``; converters: ``raw_label``); {} if absent."""
+    try:
+        objects = json.loads((Path(gt) / "instances.json").read_text())
+        return {int(o["id"]): str(o.get("name") or o.get("raw_label") or o["id"]) for o in objects}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
 def majority_classes(instance_maps: Sequence[np.ndarray], semantic_maps: Sequence[np.ndarray]) -> Dict[int, int]:
     """Class of each instance id from per-frame semantic maps: the majority class over its pixels (ties: smaller)."""
     inst = np.concatenate([np.asarray(m).ravel() for m in instance_maps]).astype(np.int64)
@@ -656,16 +716,33 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
 
     # The user's own 2D semantic maps of the same held-out frames, scored the same way: what multi-view voting
     # must beat (paper: voting across views avoids single-view inconsistency).
-    if has_2d and not from_maps:
+    input_sem = None
+    if has_2d:
+        if from_maps:  # the scene's own semantics/ (the input a run on it would be trained with), when it has them
+            sem_paths = label_io.resolve_label_paths(data, [Path(f"{s}.png") for s in stems], label_io.SEMANTIC_KEY,
+                                                     label_io.SEMANTIC_DIR)
+        else:
+            outputs = pipeline.datamanager.eval_dataset._dataparser_outputs
+            sem_paths = label_io.resolve_label_paths(Path(pipeline.datamanager.config.dataparser.data),
+                                                     outputs.image_filenames, label_io.SEMANTIC_KEY,
+                                                     label_io.SEMANTIC_DIR)
+        if len(sem_paths) == len(gt_sem) and all(p.is_file() for p in sem_paths):
+            input_sem = [label_io.fit_to_camera(label_io.read_label_map(p, "semantic map"), *g.shape, p)
+                         .astype(np.int64) for p, g in zip(sem_paths, gt_sem)]
+            top = max(int(c["id"]) for c in classes)
+            if from_maps and any(int(m.max(initial=0)) > top for m in input_sem):
+                input_sem = None  # another label space than the GT's (not what a run on this GT trains with)
+    if input_sem is not None and not from_maps:
         num_classes = max(int(c["id"]) for c in classes) + 1
-        data = Path(pipeline.datamanager.config.dataparser.data)
-        sem_paths = label_io.resolve_label_paths(data, pipeline.datamanager.eval_dataset._dataparser_outputs.image_filenames,
-                                                 label_io.SEMANTIC_KEY, label_io.SEMANTIC_DIR)
-        if all(p.is_file() for p in sem_paths):
-            conf_in = sum(metrics.confusion_matrix(
-                label_io.fit_to_camera(label_io.read_label_map(p, "semantic map"), *g.shape, p).ravel().astype(np.int64),
-                g.ravel(), num_classes) for p, g in zip(sem_paths, gt_sem))
-            results["2d_input_semantics"] = {k: v for k, v in metrics.semantic_scores(conf_in).items() if k in ("miou", "macc")}
+        conf_in = sum(metrics.confusion_matrix(p.ravel(), g.ravel(), num_classes) for p, g in zip(input_sem, gt_sem))
+        results["2d_input_semantics"] = {k: v for k, v in metrics.semantic_scores(conf_in).items()
+                                         if k in ("miou", "macc")}
+    # Small objects (issue 17): per class, voted vs input; instance recall by size.
+    if has_2d and all(f.semantic is not None for f in frames):
+        results["2d_per_class"] = score_2d_per_class([f.semantic for f in frames], gt_sem, classes, input_sem)
+    if has_2d:
+        results["2d_instance_recall"] = score_instance_recall([f.instance for f in frames], gt_inst, gt_sem, classes,
+                                                              read_gt_instance_names(gt))
 
     # ------------------------------------------------------------------ 3D on the GT point cloud
     points = Path(cmd.points) if cmd.points else gt / "points.ply"
@@ -759,7 +836,7 @@ def print_table(results: Dict) -> None:
     counts = {"frames", "points", "points_seen", "points_labelled", "points_projected", "points_filled", "instances",
               "fill_rounds"}
     for section, row in results.items():
-        if not isinstance(row, dict):
+        if not isinstance(row, dict) or section in (PER_CLASS_2D, RECALL_2D):
             continue
         label = _row_label(section, row)
         for key, value in row.items():
@@ -783,3 +860,48 @@ def print_table(results: Dict) -> None:
                 cells += ["-" if v.get(k) is None else f"{100 * v[k]:.1f}" for k in ("ap", "ap50", "ap25")]
             ptable.add_row(name, *cells)
         CONSOLE.print(ptable)
+    print_small_object_tables(results)
+
+
+PER_CLASS_2D = "2d_per_class"
+RECALL_2D = "2d_instance_recall"
+
+
+def _pct(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{100 * v:.1f}"
+
+
+def print_small_object_tables(results: Dict) -> None:
+    """The per-class 2D table (voted vs input IoU, GT pixels) and the instance recall by size, when present."""
+    from nerfstudio.utils.rich_utils import CONSOLE
+    from rich.table import Table
+
+    row = results.get(PER_CLASS_2D)
+    if isinstance(row, dict) and isinstance(row.get("per_class"), dict):
+        has_input = "miou_input" in row
+        t = Table(title=f"Per-class 2D IoU (%), {row.get('frames', '?')} held-out frames")
+        for col in ("class", "GT pixels", "IoU voted") + (("IoU input", "voted - input") if has_input else ()):
+            t.add_column(col, justify="left" if col == "class" else "right")
+        for name, r in row["per_class"].items():
+            cells = [name, str(r["gt_pixels"]), _pct(r["iou"])]
+            if has_input:
+                cells += [_pct(r.get("iou_input")), _pct(r.get("iou_delta"))]
+            t.add_row(*cells)
+        miou, miou_in = row.get("miou"), row.get("miou_input")
+        delta = miou - miou_in if miou is not None and miou_in is not None else None
+        t.add_row("mean (mIoU)", "", _pct(miou), *((_pct(miou_in), _pct(delta)) if has_input else ()))
+        CONSOLE.print(t)
+    row = results.get(RECALL_2D)
+    if isinstance(row, dict) and "things" in row:
+        t = Table(title="Instance recall by mean pixel area",
+                  caption=f"GT things matched at IoU > {row.get('iou_threshold', 0.5)}, {row.get('frames', '?')} "
+                          "held-out frames pooled")
+        for col in ("GT things", "count", "matched", "recall %"):
+            t.add_column(col, justify="left" if col == "GT things" else "right")
+        labels = {"lt100": "< 100 px", "100_500": "100-500 px", "500_2000": "500-2000 px", "ge2000": ">= 2000 px",
+                  "lt500": "< 500 px", "ge500": ">= 500 px"}
+        for key, shown in labels.items():
+            if f"things_{key}" in row:
+                t.add_row(shown, str(row[f"things_{key}"]), str(row[f"matched_{key}"]), _pct(row.get(f"recall_{key}")))
+        t.add_row("all", str(row["things"]), str(row["matched"]), _pct(row.get("recall")))
+        CONSOLE.print(t)

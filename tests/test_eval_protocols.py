@@ -311,3 +311,83 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
     maps = _eval(gt=synth_scene / "gt", predictions=_perfect_maps(synth_scene, tmp_path / "p"), protocol=("sensor-depth",),
                  output=tmp_path / "maps.json")["3d_sensor_depth"]
     assert (row["points_projected"], row["points_filled"]) == (maps["points_projected"], maps["points_filled"])
+
+
+# ------------------------------------------------------------------ small objects: per-class 2D table, recall by size
+def test_per_class_and_recall_rows_hand_made():
+    """The two issue-17 rows on two tiny frames (numbers as in test_metrics.py, through eval's row builders)."""
+    gt_sem = [np.array([[5, 5, 5, 6], [6, 1, 1, 0]])]
+    gt_inst = [np.array([[7, 7, 7, 8], [8, 1, 1, 0]])]
+    voted = [np.array([[5, 5, 6, 6], [6, 1, 1, 1]])]
+    inp = [np.array([[5, 6, 6, 6], [1, 1, 1, 0]])]
+    row = ev.score_2d_per_class(voted, gt_sem, CLASSES, inp)
+    # chair (3 px): voted TP 2, predicted 2 -> 2/3; input TP 1, predicted 1 -> 1/3
+    # table (2 px): voted TP 2, predicted 3 -> 2/3; input TP 1, predicted 3 -> 1/4
+    # wall (2 px): voted TP 2, predicted 2 (the pixel on GT 0 is not evaluated) -> 1; input TP 2, predicted 3 -> 2/3
+    assert list(row["per_class"]) == ["wall", "chair", "table"] and row["frames"] == 1
+    pc = row["per_class"]
+    assert [pc[n]["gt_pixels"] for n in pc] == [2, 3, 2]
+    assert [pc[n]["iou"] for n in pc] == pytest.approx([1.0, 2 / 3, 2 / 3])
+    assert [pc[n]["iou_input"] for n in pc] == pytest.approx([2 / 3, 1 / 3, 1 / 4])
+    assert row["miou"] == pytest.approx(7 / 9) and row["miou_input"] == pytest.approx((2 / 3 + 1 / 3 + 1 / 4) / 3)
+    # recall: chair 7 (3 px) and table 8 (2 px) are the GT things; prediction 20 covers chair 7's first two pixels,
+    # 21 its third pixel and table 8 -> IoU(7, 20) = 2/3 matched; IoU(8, 21) = 2/3 matched only with 21 alone
+    pred = [np.array([[20, 20, 21, 21], [21, 3, 3, 3]])]
+    rec = ev.score_instance_recall(pred, gt_inst, gt_sem, CLASSES, {7: "chair_1"})
+    # 21 has 3 px: 1 on chair 7, 2 on table 8 -> IoU(8, 21) = 2 / (2 + 3 - 2) = 2/3; IoU(7, 20) = 2 / 3
+    assert (rec["things"], rec["matched"], rec["recall"]) == (2, 2, 1.0)
+    assert (rec["things_lt100"], rec["matched_lt100"], rec["recall_lt100"], rec["things_ge2000"]) == (2, 2, 1.0, 0)
+    assert math.isnan(rec["recall_ge500"]) and rec["things_lt500"] == 2
+    assert [(d["name"], d["class"], d["mean_area"], d["matched"]) for d in rec["instances"]] == [
+        ("chair_1", "chair", 3.0, True), ("8", "table", 2.0, True)]
+
+
+def test_small_object_rows_on_the_synth_scene(synth_scene, tmp_path, capsys):
+    """Perfect maps of the default (tabletop) scene: every class at IoU 1 beside the simulated input maps' IoU, every
+    GT thing recalled; then one small thing painted as the table under it: its class loses IoU, its recall is 0."""
+    preds = _perfect_maps(synth_scene, tmp_path / "preds")
+    res = _eval(gt=synth_scene / "gt", predictions=preds, protocol=("sensor-depth",), figure_frames=0,
+                output=tmp_path / "eval.json")
+    pc = res["2d_per_class"]
+    assert pc["frames"] == 4 and pc["miou"] == pytest.approx(1.0)
+    assert sum(r["gt_pixels"] for r in pc["per_class"].values()) == 4 * 80 * 60  # the room is closed: no GT void
+    assert all(r["iou"] == pytest.approx(1.0) for r in pc["per_class"].values())
+    assert 0.3 < pc["miou_input"] < 0.95  # the simulated segmenter's maps of the same frames (its class confusions)
+    assert pc["miou"] == pytest.approx(res["2d"]["miou"])
+    small = [n for n in ("cup", "book", "toy", "bottle") if n in pc["per_class"]]
+    assert len(small) >= 3
+    rec = res["2d_instance_recall"]
+    assert rec["recall"] == 1.0 and rec["things"] == rec["matched"] >= 20
+    assert rec["things_lt100"] + rec["things_100_500"] + rec["things_500_2000"] + rec["things_ge2000"] == rec["things"]
+    assert rec["things_lt500"] + rec["things_ge500"] == rec["things"] and rec["things_lt100"] >= 5
+    out = capsys.readouterr().out
+    assert "Per-class 2D IoU" in out and "Instance recall by mean pixel area" in out
+
+    # the largest cup of the held-out frames becomes part of the table it stands on, in every held-out frame
+    inst = json.loads((synth_scene / "gt" / "instances.json").read_text())
+    cls = {o["id"]: o["class_id"] for o in inst}
+    table = next(o for o in inst if o["name"] == "table_1")
+    cups = [d for d in rec["instances"] if d["class"] == "cup" and d["name"] in ("cup_1", "cup_2")]
+    cup = max(cups, key=lambda d: d["mean_area"])
+    for stem in _held_out(synth_scene):
+        for sub, value in (("instance", table["id"]), ("semantic", table["class_id"])):
+            path = preds / sub / f"{stem}.png"
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            gi = cv2.imread(str(synth_scene / "gt" / "instance" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+            img[gi == cup["id"]] = value
+            cv2.imwrite(str(path), img)
+    res = _eval(gt=synth_scene / "gt", predictions=preds, protocol=("sensor-depth",), figure_frames=0,
+                output=tmp_path / "eval2.json")
+    rec2 = res["2d_instance_recall"]
+    assert rec2["matched"] == rec["matched"] - 1
+    lost = {d["name"]: d for d in rec2["instances"]}[cup["name"]]
+    assert not lost["matched"] and lost["iou"] < 0.1  # its best overlap is now the table's prediction
+    bucket = "lt100" if cup["mean_area"] < 100 else "100_500"
+    assert rec2[f"matched_{bucket}"] == rec[f"matched_{bucket}"] - 1
+    pc2 = res["2d_per_class"]["per_class"]
+    cup_pixels = pc2["cup"]["gt_pixels"]
+    assert pc2["cup"]["iou"] < 1.0 and pc2["table"]["iou"] < 1.0 and pc2["chair"]["iou"] == pytest.approx(1.0)
+    assert pc2["cup"]["iou_input"] == pytest.approx(pc["per_class"]["cup"]["iou_input"])  # the input is unchanged
+    assert cls[cup["id"]] == pc2["cup"]["class_id"] and cup_pixels == pc["per_class"]["cup"]["gt_pixels"]
+    saved = json.loads((tmp_path / "eval2.json").read_text())
+    assert saved["2d_instance_recall"]["recall_lt500"] is not None and "instances" in saved["2d_instance_recall"]
