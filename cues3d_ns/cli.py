@@ -169,13 +169,18 @@ class Disambiguate:
     """Override the smallest connected piece of a 2D mask kept for back-projection (fraction of the image)."""
     phase2_downscale: Optional[int] = None
     """Override the phase-2 render downscale factor."""
+    rejoin_within_groups: Optional[bool] = None
+    """Override the all-pairs pass over each group's instances after the tree."""
+    min_views_per_instance: Optional[int] = None
+    """Override the views an instance needs to stand alone (1 = off)."""
 
     def main(self) -> None:
         from cues3d_ns.inference import load_pipeline
 
         _, pipeline, step = load_pipeline(self.load_config, test_mode="test")
         for name in ("skip_disambiguation", "threshold_units", "voxel_size", "match_distance", "min_matches",
-                     "min_accumulation", "max_depth_gap", "mask_erosion", "min_piece_fraction", "phase2_downscale"):
+                     "min_accumulation", "max_depth_gap", "mask_erosion", "min_piece_fraction", "phase2_downscale",
+                     "rejoin_within_groups", "min_views_per_instance"):
             if getattr(self, name) is not None:
                 setattr(pipeline.config, name, getattr(self, name))
         # Phase 2 groups the user's original per-image masks, even when the checkpoint already holds M̃.

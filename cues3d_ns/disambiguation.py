@@ -94,8 +94,10 @@ from scipy.spatial import cKDTree
 
 __all__ = [
     "DisambiguationStats",
+    "absorb_unsupported",
     "disambiguate",
     "disambiguate_group",
+    "rejoin_within_groups",
     "voxel_downsample",
 ]
 
@@ -736,3 +738,154 @@ def disambiguate(
         num_leaf_voxels=total.leaf_voxels,
     )
     return ids, stats
+
+
+# --------------------------------------------------------------------------------------------
+# Passes after the tree (beyond the paper; each an option, measured in the README)
+# --------------------------------------------------------------------------------------------
+
+
+def rejoin_within_groups(
+    points: Sequence[np.ndarray],
+    group_ids: Union[Sequence[int], np.ndarray],
+    ids: Union[Sequence[int], np.ndarray],
+    voxel_size: float = 0.05,
+    match_distance: float = 0.075,
+    min_matches: float = 50,
+    *,
+    max_sweeps: int = 100,
+) -> np.ndarray:
+    """Compare the instances of each rendered group again, all pairs, until nothing joins.
+
+    The pairwise tree compares two labels once, when their subtrees meet; two labels that sit in one cloud are never
+    compared again.  So when views 1 and 2 of a wall see disjoint halves (no overlap: two labels) and view 3 sees
+    both halves, view 3 joins only one of them and the wall stays two instances for good.  Here each instance is
+    the voxel-mean cloud of all its masks' points, and the tree's rule is applied to every pair of instances *of
+    one group* (groups still never interact: the instance field said they differ, and touching surfaces of
+    different groups -- a cup on a table, a wall on the floor -- would pass the half-overlap rule): the smaller
+    instance's points look up their nearest neighbour in the larger one, and with ``o`` matches below
+    ``match_distance`` they join when ``2 o > |smaller|`` or ``o > min_matches`` (sizes in voxels).  Per sweep each
+    instance joins at most its best qualifying partner (largest ``o``; ties: smaller ID), as ``multi_match="best"``
+    does in the tree, so one under-segmented mask covering two look-alikes cannot chain them in one step; sweeps
+    repeat on the joined clouds until none joins.  Decisions of a sweep use the clouds at its start, so the result
+    does not depend on the order of the pairs.
+
+    Args:
+        points: per mask ``(Q, 3)`` points (as given to :func:`disambiguate`).
+        group_ids: per mask rendered ID.
+        ids: per mask instance ID from :func:`disambiguate`.
+        voxel_size, match_distance, min_matches: as in :func:`disambiguate` (same units).
+        max_sweeps: safety bound (each sweep that changes anything removes at least one instance).
+
+    Returns:
+        ``(L,)`` int64 IDs ``1..K`` in order of first appearance; instances of different groups never share one.
+    """
+    _check_params(voxel_size, match_distance, min_matches, "best", 1)
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
+    gid = np.asarray(group_ids).reshape(-1)
+    if ids.shape[0] != len(points) or gid.shape[0] != len(points):
+        raise ValueError(f"got {len(points)} point arrays, {gid.shape[0]} group ids and {ids.shape[0]} ids")
+    prepared = [_prepare(p) for p in points]
+    for g in np.unique(gid):
+        members = np.flatnonzero(gid == g)
+        for _ in range(max_sweeps):
+            labs = np.unique(ids[members])
+            if labs.shape[0] < 2:
+                break
+            clouds = {}
+            for lab in labs.tolist():
+                pts = [prepared[i] for i in members[ids[members] == lab] if prepared[i].shape[0]]
+                if pts:
+                    clouds[lab] = voxel_downsample(np.concatenate(pts).astype(np.float64), voxel_size)
+            if len(clouds) < 2:
+                break
+            order = sorted(clouds, key=lambda lab: (-clouds[lab].shape[0], lab))  # larger first
+            lo = {lab: clouds[lab].min(axis=0) for lab in order}
+            hi = {lab: clouds[lab].max(axis=0) for lab in order}
+            trees = {}
+            best = {}  # smaller label -> (overlap, larger label)
+            for a_pos, big in enumerate(order):
+                for small in order[a_pos + 1:]:
+                    if ((lo[small] >= hi[big] + match_distance).any() or (lo[big] >= hi[small] + match_distance).any()):
+                        continue
+                    if big not in trees:
+                        trees[big] = cKDTree(clouds[big])
+                    dist, _ = trees[big].query(clouds[small], k=1, distance_upper_bound=match_distance)
+                    o = int(np.count_nonzero(dist < match_distance))
+                    if o and (2 * o > clouds[small].shape[0] or o > min_matches):
+                        prev = best.get(small)
+                        if prev is None or o > prev[0] or (o == prev[0] and big < prev[1]):
+                            best[small] = (o, big)
+            if not best:
+                break
+            # Union of the chosen edges (each smaller instance -> its best larger one).
+            parent = {lab: lab for lab in clouds}
+
+            def find(x):
+                while parent[x] != x:
+                    parent[x] = parent[parent[x]]
+                    x = parent[x]
+                return x
+
+            for small, (_, big) in sorted(best.items()):
+                ra, rb = find(big), find(small)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+            lut = {lab: find(lab) for lab in clouds}
+            ids[members] = [lut.get(v, v) for v in ids[members].tolist()]
+    return _first_appearance_ids(ids)
+
+
+def absorb_unsupported(
+    ids: Union[Sequence[int], np.ndarray],
+    group_ids: Union[Sequence[int], np.ndarray],
+    frames: Union[Sequence[int], np.ndarray],
+    num_points: Union[Sequence[int], np.ndarray],
+    min_views: int = 2,
+) -> np.ndarray:
+    """Instances found in fewer than ``min_views`` training views join their rendered group's best-supported one.
+
+    Disambiguation can only *split* a group where 3D points say two masks are apart.  A mask whose rendered depth
+    is wrong (a floater, the background through a gap; on the demo scene such masks are off by a median of several
+    metres) matches nothing and becomes an instance of its own, seen in one view: multi-view evidence, the whole
+    basis of the method, says nothing for it, while the instance field's rendered ID -- a consensus over all views
+    -- put it in its group.  So an instance whose masks come from fewer than ``min_views`` distinct views (masks
+    without any usable point count as seen in no view) takes the ID of the group's instance with the most views
+    (ties: most points, then the smaller ID), which is what the rendered ID alone would have said; a group whose
+    instances all lack support keeps them.  ``min_views=1`` turns this off (the paper: every mask that matches
+    nothing stays an instance).
+
+    Args:
+        ids: per mask instance ID (e.g. from :func:`disambiguate`).
+        group_ids: per mask rendered ID.
+        frames: per mask training view index.
+        num_points: per mask number of usable 3D points (0: no geometry).
+        min_views: distinct views an instance needs to stand alone.
+
+    Returns:
+        ``(L,)`` int64 IDs ``1..K`` in order of first appearance.
+    """
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
+    gid = np.asarray(group_ids).reshape(-1)
+    fr = np.asarray(frames).reshape(-1)
+    npts = np.asarray(num_points).reshape(-1)
+    if not (ids.shape == gid.shape == fr.shape == npts.shape):
+        raise ValueError("ids, group_ids, frames and num_points must have one entry per mask")
+    if min_views < 1:
+        raise ValueError("min_views must be >= 1")
+    if min_views == 1 or ids.shape[0] == 0:
+        return _first_appearance_ids(ids)
+    for g in np.unique(gid):
+        members = np.flatnonzero(gid == g)
+        support = {}
+        for lab in np.unique(ids[members]).tolist():
+            m = members[ids[members] == lab]
+            seen = m[npts[m] > 0]
+            support[lab] = (int(np.unique(fr[seen]).shape[0]), int(npts[m].sum()))
+        strong = [lab for lab, (views, _) in support.items() if views >= min_views]
+        if not strong:
+            continue
+        main = min(strong, key=lambda lab: (-support[lab][0], -support[lab][1], lab))
+        weak = [lab for lab, (views, _) in support.items() if views < min_views]
+        ids[members[np.isin(ids[members], weak)]] = main
+    return _first_appearance_ids(ids)

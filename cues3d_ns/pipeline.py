@@ -30,7 +30,7 @@ from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from cues3d_ns.datamanager import INSTANCE_INDICES, INSTANCE_RAY_BUNDLE, Cues3DDataManager, Cues3DDataManagerConfig
-from cues3d_ns.disambiguation import disambiguate
+from cues3d_ns.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups
 from cues3d_ns import input_checks, safe_io
 from cues3d_ns.label_store import LabelStore
 from cues3d_ns.rng_state import RngState
@@ -66,6 +66,10 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """tau_d: nearest-neighbour match distance between 3D masks, in threshold-units (paper: 0.075)."""
     min_matches: int = 50
     """tau_n: matched-point count that joins two masks regardless of relative overlap (paper: 50)."""
+    rejoin_within_groups: bool = True
+    """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the same rule until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
+    min_views_per_instance: int = 2
+    """An instance seen in fewer distinct training views (masks without a usable 3D point: none) joins its rendered group's best-supported instance, as the rendered ID says (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
     metres_per_unit: float = 1.0
     """Metres per unit of the input poses, for threshold-units metres (1 for ScanNet/ScanNet++/Replica; COLMAP's scale is arbitrary)."""
     min_accumulation: float = 0.5
@@ -230,13 +234,14 @@ class Cues3DPipeline(VanillaPipeline):
         if self.config.skip_disambiguation:
             return np.asarray(masks.group_ids, dtype=np.int64)
         scale = self.threshold_scale()
-        return disambiguate(
-            masks.points,
-            np.asarray(masks.group_ids, dtype=np.int64),
-            voxel_size=self.config.voxel_size * scale,
-            match_distance=self.config.match_distance * scale,
-            min_matches=self.config.min_matches,
-        )
+        groups = np.asarray(masks.group_ids, dtype=np.int64)
+        thresholds = dict(voxel_size=self.config.voxel_size * scale, match_distance=self.config.match_distance * scale,
+                          min_matches=self.config.min_matches)
+        ids = disambiguate(masks.points, groups, **thresholds)
+        if self.config.rejoin_within_groups:
+            ids = rejoin_within_groups(masks.points, groups, ids, **thresholds)
+        return absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
+                                  min_views=self.config.min_views_per_instance)
 
     @torch.no_grad()
     def run_phase2(self, step: int = 0, output_dir: Optional[Path] = None, apply: bool = True,

@@ -5,8 +5,10 @@ import pytest
 
 from cues3d_ns.disambiguation import (
     DisambiguationStats,
+    absorb_unsupported,
     disambiguate,
     disambiguate_group,
+    rejoin_within_groups,
     voxel_downsample,
 )
 
@@ -343,3 +345,80 @@ def test_voxel_downsample_matches_naive(outlier):
     naive = np.stack([np.bincount(inv, weights=q[:, k]) for k in range(3)], axis=1)
     naive /= np.bincount(inv)[:, None]
     np.testing.assert_allclose(d, naive, rtol=0, atol=1e-12)  # same (x-major) order
+
+
+# ------------------------------------------------------------------------------------------
+# Passes after the tree
+# ------------------------------------------------------------------------------------------
+
+
+def test_rejoin_repairs_a_wall_the_tree_leaves_split():
+    """Views 0 and 1 see disjoint halves of one wall (the tree pairs them first: no overlap, two labels); view 2
+    sees both halves but joins only its best one ("best"). The all-pairs pass compares the two halves' instances
+    again, now with view 2's points inside one of them, and joins them. A far object of the same group stays apart."""
+    rng = np.random.default_rng(0)
+    wall = [wall_view(rng, 0.0, 1.0, density=600), wall_view(rng, 1.2, 2.2, density=600),
+            wall_view(rng, 0.5, 1.7, density=600)]
+    far = [p + [0, 0, 3.0] for p in (wall_view(rng, 0.0, 0.5, density=600), wall_view(rng, 0.1, 0.6, density=600))]
+    points = wall + far
+    groups = np.zeros(len(points), dtype=np.int64)
+    tree = disambiguate(points, groups, V, TAU_D, TAU_N)
+    assert len(np.unique(tree[:3])) == 2  # the tree's limitation, on purpose
+    ids = rejoin_within_groups(points, groups, tree, V, TAU_D, TAU_N)
+    assert len(np.unique(ids[:3])) == 1
+    assert ids[3] == ids[4] and ids[3] != ids[0]
+    assert sorted(np.unique(ids)) == [1, 2]
+
+
+def test_rejoin_never_joins_across_groups_and_is_idempotent():
+    rng = np.random.default_rng(1)
+    a = sphere_view(rng, [0, 0, 0], 0.3, [1, 0, 0])
+    b = sphere_view(rng, [0, 0, 0], 0.3, [0, 1, 0])  # the same place, but the instance field said: another object
+    points, groups = [a, b], np.array([7, 9])
+    ids = rejoin_within_groups(points, groups, disambiguate(points, groups), V, TAU_D, TAU_N)
+    assert ids[0] != ids[1]
+    again = rejoin_within_groups(points, groups, ids, V, TAU_D, TAU_N)
+    np.testing.assert_array_equal(again, ids)
+
+
+def test_rejoin_best_partner_only_per_sweep():
+    """A small instance that qualifies (o > tau_n) with two apart instances of its group joins only the one it
+    overlaps most in a sweep; the next sweep compares the joined cloud with the other one by the same rule."""
+    rng = np.random.default_rng(2)
+    left = wall_view(rng, 0.0, 2.0, density=2000)
+    right = wall_view(rng, 2.3, 4.3, density=2000)
+    bridge = wall_view(rng, 1.45, 2.75, density=2000)  # ~250 voxels (48 %) within tau_d of left, ~210 (40 %) of right
+    points, groups = [left, right, bridge], np.zeros(3, dtype=np.int64)
+    one = rejoin_within_groups(points, groups, np.array([1, 2, 3]), V, TAU_D, 100, max_sweeps=1)
+    np.testing.assert_array_equal(one, [1, 2, 1])
+    full = rejoin_within_groups(points, groups, np.array([1, 2, 3]), V, TAU_D, 100)
+    np.testing.assert_array_equal(full, [1, 1, 1])  # right overlaps left+bridge by ~190 > 100 points
+    strict = rejoin_within_groups(points, groups, np.array([1, 2, 3]), V, TAU_D, 10_000)
+    np.testing.assert_array_equal(strict, [1, 2, 3])  # under half of the bridge near either side: nothing joins
+
+
+def test_absorb_unsupported_single_view_instances():
+    # group 5: instance 1 seen in views 0, 1, 2; instance 2 seen once (a mask with wrong depth); instance 3 is a
+    # mask without points. group 8: one single-view instance only -> kept (nothing better to join).
+    ids = np.array([1, 1, 1, 2, 3, 4])
+    groups = np.array([5, 5, 5, 5, 5, 8])
+    frames = np.array([0, 1, 2, 1, 3, 0])
+    npts = np.array([40, 30, 50, 20, 0, 10])
+    out = absorb_unsupported(ids, groups, frames, npts, min_views=2)
+    np.testing.assert_array_equal(out, [1, 1, 1, 1, 1, 2])
+    # two masks of ONE view are still one view
+    out = absorb_unsupported(np.array([1, 1, 2, 2]), np.zeros(4), np.array([0, 1, 2, 2]), np.ones(4), min_views=2)
+    np.testing.assert_array_equal(out, [1, 1, 1, 1])
+    # min_views=1 is off: only renumbering
+    np.testing.assert_array_equal(absorb_unsupported(ids * 10, groups, frames, npts, min_views=1), [1, 1, 1, 2, 3, 4])
+
+
+def test_absorb_picks_the_instance_with_most_views_then_points():
+    ids = np.array([1, 1, 2, 2, 3])
+    frames = np.array([0, 1, 2, 3, 4])
+    npts = np.array([1, 1, 50, 50, 5])
+    out = absorb_unsupported(ids, np.zeros(5), frames, npts, min_views=2)
+    assert out[4] == out[2]  # instances 1 and 2 both have 2 views; 2 has more points
+    assert out[0] != out[2]
+    with pytest.raises(ValueError):
+        absorb_unsupported(ids, np.zeros(5), frames, npts, min_views=0)
