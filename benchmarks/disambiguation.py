@@ -45,7 +45,7 @@ from scipy.spatial import cKDTree
 # ``benchmarks`` package.)
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from cues3d_ns.disambiguation import disambiguate  # noqa: E402
+from cues3d_ns.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups  # noqa: E402
 from cues3d_ns.grouping_metrics import grouping_scores  # noqa: E402
 
 
@@ -227,8 +227,10 @@ def make_scene(
     masks_full: int = 13000,
     points_full: float = 50e6,
     seed: int = 0,
+    with_frames: bool = False,
 ):
-    """Synthetic mask set.  Returns (points list, group ids, true object ids) in frame order.
+    """Synthetic mask set.  Returns (points list, group ids, true object ids) in frame order (+ the frame of
+    each mask with ``with_frames``).
 
     ``views`` scales the number of views each object is seen in (and thus the masks),
     ``point_scale`` the points per mask.  Defaults give ~13k masks and ~50M points.
@@ -320,6 +322,9 @@ def make_scene(
     pts = [mask_pts[i] for i in order]
     gids = [objects[records[i][1]][0] for i in order]
     tids = [records[i][1] for i in order]
+    if with_frames:
+        frames = np.array([records[i][0] for i in order], dtype=np.int64)
+        return pts, np.array(gids, dtype=np.int64), np.array(tids, dtype=np.int64), frames
     return pts, np.array(gids, dtype=np.int64), np.array(tids, dtype=np.int64)
 
 
@@ -403,8 +408,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
-    pts, gids, tids = make_scene(args.views, args.point_scale, args.groups, args.multi_groups,
-                                 args.seen_once, seed=args.seed)
+    pts, gids, tids, frames = make_scene(args.views, args.point_scale, args.groups, args.multi_groups,
+                                         args.seen_once, seed=args.seed, with_frames=True)
     n_pts = sum(p.shape[0] for p in pts)
     print(f"scene: {len(pts)} masks, {n_pts / 1e6:.1f}M points, {len(np.unique(gids))} groups, "
           f"{len(np.unique(tids))} objects, {args.views} views (built in {time.perf_counter() - t0:.1f}s)")
@@ -422,6 +427,12 @@ def main(argv=None) -> int:
     rows.append((f"ours (workers={args.workers})", "full", t_par, m_par, grouping_scores(par, tids)))
     uni, t_uni, m_uni = _run(disambiguate, pts, gids, workers=args.workers, multi_match="union")
     rows.append(("ours multi_match=union", "full", t_uni, m_uni, grouping_scores(uni, tids)))
+    # The passes after the tree that training runs by default (beyond the paper; see disambiguation.py).
+    rej, t_rej, m_rej = _run(rejoin_within_groups, pts, gids, par)
+    rows.append(("+ rejoin_within_groups", "full", t_rej, m_rej, grouping_scores(rej, tids)))
+    npts = [p.shape[0] for p in pts]
+    both = absorb_unsupported(rej, gids, frames, npts, min_views=2)
+    rows.append(("+ absorb_unsupported(2)", "full", None, None, grouping_scores(both, tids)))
 
     if not args.skip_ref:
         # Estimate the reference cost on 5 % of the groups unless a subset size is forced.

@@ -1,0 +1,119 @@
+"""Phase-2 variants on one trained checkpoint: every training view rendered once, then each variant's 3D masks,
+disambiguation and grouping scores (ARI/NMI against the scene's GT objects) on the same renders (prints a table).
+
+    python benchmarks/phase2_variants.py --load-config RUN/config.yml [--gt-depth] [--output variants.json]
+
+Phase 2 is deterministic given the renders, so each row equals what ``cues3d disambiguate --load-config
+RUN/config.yml <the row's overrides>`` reports, without rendering the views once per variant. ``--gt-depth`` adds
+every variant again with the 3D points back-projected from the scene's GT depth (``gt/depth/<stem>.png``, z in
+millimetres) instead of the rendered depth: the ceiling of the grouping when the geometry is perfect. The run's
+checkpoint is the *latest* one in its folder: to score the phase-2 input of a finished run, point it at a copy of
+the run holding only the checkpoint of the step before the switch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+PAPER = dict(rejoin_within_groups=False, min_views_per_instance=1)
+VARIANTS = [
+    ("paper: pairwise tree only", dict(PAPER)),
+    ("tree + min-views 2", dict(PAPER, min_views_per_instance=2)),
+    ("tree + rejoin", dict(PAPER, rejoin_within_groups=True)),
+    ("tree + rejoin + min-views 2 (default)", dict(rejoin_within_groups=True, min_views_per_instance=2)),
+    ("tree + rejoin + min-views 3", dict(rejoin_within_groups=True, min_views_per_instance=3)),
+    ("default + depth gap <= tau_d", dict(rejoin_within_groups=True, min_views_per_instance=2, max_depth_gap=0.075)),
+    ("default + depth gap <= 2 tau_d", dict(rejoin_within_groups=True, min_views_per_instance=2, max_depth_gap=0.15)),
+]
+BASE = dict(min_accumulation=0.5, max_depth_gap=0.0, mask_erosion=0, phase2_downscale=1, skip_disambiguation=False)
+
+
+def gt_points(camera, scene: Path, stem: str, units_per_metre: float) -> np.ndarray:
+    """(H, W, 3) points in the model frame from the GT z-depth (NaN where the GT has none)."""
+    z = cv2.imread(str(scene / "gt" / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+    if z is None:
+        raise SystemExit(f"{scene / 'gt' / 'depth' / (stem + '.png')}: missing (--gt-depth needs GT depth maps)")
+    z = z.astype(np.float64) / 1000.0
+    rays = camera.generate_rays(camera_indices=0, keep_shape=True)
+    h, w = z.shape
+    fx, fy, cx, cy = (float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy"))
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    ray_per_z = np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
+    p = rays.origins.numpy() + rays.directions.numpy() * (z * ray_per_z * units_per_metre)[..., None]
+    p[z <= 0] = np.nan
+    return p.astype(np.float32)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--load-config", type=Path, required=True, help="the run's config.yml")
+    parser.add_argument("--gt-depth", action="store_true", help="also every variant with GT-depth points")
+    parser.add_argument("--output", type=Path, default=None, help="also write the rows as JSON")
+    args = parser.parse_args()
+
+    import torch
+
+    from cues3d_ns.inference import load_pipeline
+
+    config, pipeline, step = load_pipeline(args.load_config, test_mode="test")
+    maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
+    scene = Path(config.pipeline.datamanager.data)
+    names = pipeline.datamanager.train_dataparser_outputs.image_filenames
+    render = pipeline.model.render_depth_and_instances
+    refine = pipeline.model.refined_train_camera
+    cache, state = {}, {"gt": False, "view": None}
+
+    def refined(cameras, index):  # phase 2 asks for each training view's refined camera, then renders it
+        state["view"] = index
+        return refine(cameras, index)
+
+    def cached(camera, *a, **k):
+        key = (state["view"], int(camera.width))
+        if key not in cache:
+            cache[key] = render(camera, *a, **k)
+        out = dict(cache[key])
+        if state["gt"]:
+            out["points"] = torch.from_numpy(gt_points(camera, scene, Path(names[state["view"]]).stem,
+                                                       pipeline.scene_scale()))
+            out["accumulation"] = torch.ones_like(out["accumulation"])  # GT depth: every pixel is a surface
+            out["expected_depth"] = out["depth"]
+        return out
+
+    pipeline.model.refined_train_camera = refined
+    pipeline.model.render_depth_and_instances = cached
+    rows = []
+    scratch = tempfile.TemporaryDirectory()  # phase 2's files go here, never into the run
+    for depth in ("rendered", "gt") if args.gt_depth else ("rendered",):
+        state["gt"] = depth == "gt"
+        for name, overrides in VARIANTS:
+            for key, value in {**BASE, **overrides}.items():
+                setattr(pipeline.config, key, value)
+            t = time.time()
+            stats = pipeline.run_phase2(step=step, output_dir=Path(scratch.name), apply=False, mask_maps=maps)
+            g = stats.get("grouping")
+            if g is None:
+                raise SystemExit(f"no GT instance maps under {scene / 'gt' / 'instance'}: nothing to score against")
+            rows.append(dict(depth=depth, variant=name, masks=stats["masks"],
+                             masks_without_points=stats.get("masks_without_points", 0),
+                             groups=stats["groups"], instances=stats["instances_before_cap"],
+                             ari_before=g["before"]["ari"], ari=g["after"]["ari"], nmi=g["after"]["nmi"],
+                             seconds=round(time.time() - t, 1)))
+    print(f"\nstep {step}, {len(cache)} views rendered once; GT objects: {g['after']['num_true']}")
+    print(f"{'depth':<9}| {'variant':<40}| masks | no points | groups -> instances | ARI before -> after | NMI")
+    for r in rows:
+        print(f"{r['depth']:<9}| {r['variant']:<40}| {r['masks']:5d} | {r['masks_without_points']:9d} | "
+              f"{r['groups']:6d} -> {r['instances']:9d} | {100 * r['ari_before']:10.1f} -> {100 * r['ari']:5.1f} | "
+              f"{100 * r['nmi']:.1f}")
+    if args.output:
+        args.output.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
