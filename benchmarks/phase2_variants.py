@@ -65,6 +65,9 @@ def main() -> None:
     config, pipeline, step = load_pipeline(args.load_config, test_mode="test")
     maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
     scene = Path(config.pipeline.datamanager.data)
+    gt_dir = pipeline.config.gt_instance_dir or scene / "gt" / "instance"
+    if not Path(gt_dir).is_dir():
+        raise SystemExit(f"{gt_dir}: no GT instance maps, nothing to score the grouping against")
     names = pipeline.datamanager.train_dataparser_outputs.image_filenames
     render = pipeline.model.render_depth_and_instances
     refine = pipeline.model.refined_train_camera
@@ -97,15 +100,15 @@ def main() -> None:
                 setattr(pipeline.config, key, value)
             t = time.time()
             stats = pipeline.run_phase2(step=step, output_dir=Path(scratch.name), apply=False, mask_maps=maps)
-            g = stats.get("grouping")
-            if g is None:
-                raise SystemExit(f"no GT instance maps under {scene / 'gt' / 'instance'}: nothing to score against")
+            g = stats.get("grouping")  # None when no mask kept a point (e.g. a barely trained run)
+            nan = float("nan")
             rows.append(dict(depth=depth, variant=name, masks=stats["masks"],
                              masks_without_points=stats.get("masks_without_points", 0),
                              groups=stats["groups"], instances=stats["instances_before_cap"],
-                             ari_before=g["before"]["ari"], ari=g["after"]["ari"], nmi=g["after"]["nmi"],
+                             ari_before=g["before"]["ari"] if g else nan, ari=g["after"]["ari"] if g else nan,
+                             nmi=g["after"]["nmi"] if g else nan, gt_objects=g["after"]["num_true"] if g else 0,
                              seconds=round(time.time() - t, 1)))
-    print(f"\nstep {step}, {len(cache)} views rendered once; GT objects: {g['after']['num_true']}")
+    print(f"\nstep {step}, {len(cache)} views rendered once; GT objects: {max(r['gt_objects'] for r in rows)}")
     print(f"{'depth':<9}| {'variant':<40}| masks | no points | groups -> instances | ARI before -> after | NMI")
     for r in rows:
         print(f"{r['depth']:<9}| {r['variant']:<40}| {r['masks']:5d} | {r['masks_without_points']:9d} | "

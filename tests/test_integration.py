@@ -4,6 +4,7 @@ Runs the real nerfstudio command-line tools in subprocesses, exactly as a user w
 """
 
 import gzip
+import json
 import os
 import re
 import shutil
@@ -259,6 +260,26 @@ def test_depth_error_benchmark_prints_its_table(trained):
     gt_median = float(rows[0].split("|")[1])
     assert 0.5 < gt_median < 10.0  # metres: the generated room, not model units
     assert all(0.0 <= float(r.split("|")[-1]) <= 1.0 for r in rows)  # accumulation
+
+
+def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained, tmp_path):
+    """The README's `python benchmarks/phase2_variants.py --load-config RUN/config.yml --gt-depth` on the tiny run:
+    one row per variant and depth source, the paper row without the passes, and nothing written into the run."""
+    run_dir, _ = trained
+    before = sorted(p.name for p in run_dir.iterdir())
+    script = Path(__file__).parents[1] / "benchmarks" / "phase2_variants.py"
+    out = tmp_path / "variants.json"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--output", out])
+    rows = json.loads(out.read_text())
+    assert len(rows) == 14 and {r["depth"] for r in rows} == {"rendered", "gt"}
+    assert "10 views rendered once" in proc.stdout
+    by = {(r["depth"], r["variant"]): r for r in rows}
+    paper = by[("rendered", "paper: pairwise tree only")]
+    default = by[("rendered", "tree + rejoin + min-views 2 (default)")]
+    assert default["instances"] <= paper["instances"]  # both passes only ever join
+    # NaN: no mask kept a point under that variant (a 7-step run's depth is no surface yet)
+    assert all(r["ari"] != r["ari"] or -1 <= r["ari"] <= 1 for r in rows)
+    assert sorted(p.name for p in run_dir.iterdir()) == before
 
 
 def test_ns_render_semantic_and_panoptic(trained, tmp_path):
