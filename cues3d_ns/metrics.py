@@ -2,7 +2,7 @@
 
 All functions are pure numpy; nothing here imports torch or nerfstudio.  Each protocol follows the
 code the numbers in the paper (and the baselines it compares with) were produced with, as summarized
-in ``docs/reference-notes.md`` section 3:
+in section 3 of the team's reference notes (``shared/docs/reference-notes.md``, kept beside the repository, not in it):
 
 * **3D class-agnostic instance AP / AP50 / AP25** -- :func:`scannet_instance_ap`,
   :func:`scannet_instance_ap_scenes`.  A faithful port of the ScanNet benchmark script
