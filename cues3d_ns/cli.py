@@ -19,6 +19,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -178,11 +179,10 @@ class Disambiguate:
         from cues3d_ns.inference import load_pipeline
 
         _, pipeline, step = load_pipeline(self.load_config, test_mode="test")
-        for name in ("skip_disambiguation", "threshold_units", "voxel_size", "match_distance", "min_matches",
-                     "min_accumulation", "max_depth_gap", "mask_erosion", "min_piece_fraction", "phase2_downscale",
-                     "rejoin_within_groups", "min_views_per_instance"):
-            if getattr(self, name) is not None:
-                setattr(pipeline.config, name, getattr(self, name))
+        # Every field but the two paths is an override of the pipeline config field of the same name.
+        for f in dataclasses.fields(self):
+            if f.name not in ("load_config", "output") and getattr(self, f.name) is not None:
+                setattr(pipeline.config, f.name, getattr(self, f.name))
         # Phase 2 groups the user's original per-image masks, even when the checkpoint already holds M̃.
         maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
         out = self.output or self.load_config.parent / "disambiguate"

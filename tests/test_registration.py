@@ -109,3 +109,17 @@ def test_presets_match_configs_readme():
     text = (Path(__file__).parents[1] / "configs" / "README.md").read_text()
     assert "| phase-1 instance rays per step (one image) | 4,096 | 512 |" in text
     assert "| iterations / phase switch | 30,000 / 20,000 | 1,500 / 1,000" in text
+
+
+def test_disambiguate_overrides_are_pipeline_fields():
+    """`cues3d disambiguate` sets each of its fields (but the two paths) on the run's pipeline config by name: a
+    misspelt or stale field would silently set an attribute phase 2 never reads."""
+    import dataclasses
+
+    from cues3d_ns.cli import Disambiguate
+    from cues3d_ns.pipeline import Cues3DPipelineConfig
+
+    pipeline_fields = {f.name for f in dataclasses.fields(Cues3DPipelineConfig)}
+    overrides = {f.name for f in dataclasses.fields(Disambiguate)} - {"load_config", "output"}
+    assert {"rejoin_within_groups", "min_views_per_instance", "voxel_size", "skip_disambiguation"} <= overrides
+    assert overrides <= pipeline_fields
