@@ -52,7 +52,7 @@ def main() -> None:
     parser.add_argument("--gpus-per-scene", type=float, default=0.0)
     args = parser.parse_args()
 
-    from cues3d_ns.batch import SceneSpec, TaskConfig, run_scene
+    from cues3d_ns.runs.batch import SceneSpec, TaskConfig, run_scene
 
     out = args.output.resolve()
     scenes = out / "scenes"
@@ -72,7 +72,7 @@ def main() -> None:
     eval_args = ["--min-accumulation", "0.0", "--depth-tolerance", "1000"]  # untrained geometry: score all pixels
     cores = os.cpu_count() or 1
 
-    # Serial: the same per-scene work (cues3d_ns.batch.run_scene, no Ray), all cores for each scene in turn.
+    # Serial: the same per-scene work (cues3d_ns.runs.batch.run_scene, no Ray), all cores for each scene in turn.
     serial_dir = out / "serial"
     cfg = TaskConfig(serial_dir, "cues3d-tiny", train, eval_args, cpus=float(cores), gpus=args.gpus_per_scene)
     serial = {}

@@ -25,7 +25,7 @@ def main() -> None:
     parser.add_argument("--views", type=int, nargs="+", default=[0, 25, 50], help="training-view indices")
     args = parser.parse_args()
 
-    from cues3d_ns.inference import load_pipeline
+    from cues3d_ns.runs.session import load_pipeline
 
     config, pipeline, _ = load_pipeline(args.load_config, test_mode="test")
     scene = args.scene or Path(config.pipeline.datamanager.data)

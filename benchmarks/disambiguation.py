@@ -4,7 +4,7 @@ Builds a synthetic, ScanNet-scale mask set (default: 240 views, ~13k masks, ~50M
 points, 200 rendered-ID groups of which 60 hold 2-5 look-alike objects placed >= 1 m apart, plus
 objects that only one view sees) and runs
 
-* ``ours``: :func:`cues3d_ns.disambiguation.disambiguate` (numpy/scipy, vectorized);
+* ``ours``: :func:`cues3d_ns.core.disambiguation.disambiguate` (numpy/scipy, vectorized);
 * ``reference``: :func:`reference_disambiguate` below, Algorithm 1 written the way its pseudo-code
   reads (python dict of matched label pairs, per-point python loops for relabelling and for
   re-voxelizing the merged cloud, per-mask ``np.unique`` voxelization, cKDTree for the nearest
@@ -45,8 +45,8 @@ from scipy.spatial import cKDTree
 # ``benchmarks`` package.)
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from cues3d_ns.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups  # noqa: E402
-from cues3d_ns.grouping_metrics import grouping_scores  # noqa: E402
+from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups  # noqa: E402
+from cues3d_ns.core.grouping_metrics import grouping_scores  # noqa: E402
 
 
 # ---------------------------------------------------------------------------------------------

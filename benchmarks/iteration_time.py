@@ -27,7 +27,7 @@ def _nerfacto_like(config):
     from nerfstudio.models.nerfacto import NerfactoModelConfig
     from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 
-    from cues3d_ns.model import Cues3DModelConfig
+    from cues3d_ns.method.model import Cues3DModelConfig
 
     m = config.pipeline.model
     nerfacto_fields = {k: v for k, v in vars(m).items() if k in NerfactoModelConfig.__dataclass_fields__ and k != "_target"}
@@ -70,7 +70,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from cues3d_ns.cli import train_config
-    from cues3d_ns.synth import generate_scene
+    from cues3d_ns.data.synth import generate_scene
 
     tmp = Path(tempfile.mkdtemp(prefix="cues3d-bench-"))
     scene = args.scene or tmp / "scene"

@@ -60,7 +60,7 @@ def main() -> None:
 
     import torch
 
-    from cues3d_ns.inference import load_pipeline
+    from cues3d_ns.runs.session import load_pipeline
 
     config, pipeline, step = load_pipeline(args.load_config, test_mode="test")
     maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)

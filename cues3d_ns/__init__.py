@@ -39,7 +39,7 @@ def _install_data_error_hook() -> None:
     previous = sys.excepthook
 
     def hook(exc_type, exc, tb):
-        from cues3d_ns.label_io import LabelDataError
+        from cues3d_ns.io.label_io import LabelDataError
 
         if issubclass(exc_type, LabelDataError):
             sys.stderr.write(f"cues3d: bad input: {exc}\n")

@@ -10,7 +10,7 @@ Dataset layouts written (the state right after each dataset's own extraction ste
 * ScanNet v2 (the raw ``<scene>.sens`` stream, its SensReader export, unzipped label zips, scan files),
   ``scannet/scans/scene0000_00/``: ``scene0000_00.sens`` (version 4: JPEG colour, zlib uint16 depth, float32 poses
   and both cameras' calibration, written here with ``struct`` field by field as ScanNet's ``SensorData.py`` reads
-  it, independently of ``cues3d_ns.sens``; the export below holds the same JPEG bytes and depth), ``color/<i>.jpg`` (at another, anisotropic resolution, like 1296x968 vs 640x480), ``pose/<i>.txt``
+  it, independently of ``cues3d_ns.data.sens``; the export below holds the same JPEG bytes and depth), ``color/<i>.jpg`` (at another, anisotropic resolution, like 1296x968 vs 640x480), ``pose/<i>.txt``
   (camera-to-world, OpenCV axes; one frame with ScanNet's ``-inf`` lost-tracking pose),
   ``intrinsic/intrinsic_color.txt`` (+ depth intrinsics and extrinsics as SensReader writes them),
   ``label-filt/<i>.png`` (16-bit TSV ids), ``instance-filt/<i>.png`` (8-bit objectId + 1),
@@ -110,7 +110,7 @@ class Synth:
 
 
 def load_synth(root: Path, point_step: int = 4) -> Synth:
-    from cues3d_ns.export import read_ply
+    from cues3d_ns.io.export import read_ply
 
     root = Path(root)
     meta = json.loads((root / "transforms.json").read_text())
@@ -324,7 +324,7 @@ class RawReplica:
 
 
 def write_replica_semantic_nerf(synth: Synth, root: Path, scene_id: str = "room_0") -> RawReplica:
-    from cues3d_ns.palette import colorize_ids
+    from cues3d_ns.core.palette import colorize_ids
 
     seq = Path(root) / "Replica_Dataset" / scene_id / "Sequence_1"
     for sub in ("rgb", "depth", "semantic_class", "semantic_instance"):

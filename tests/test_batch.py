@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
-from cues3d_ns.batch import BatchError, parse_scene_list
+from cues3d_ns.runs.batch import BatchError, parse_scene_list
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200", "OMP_NUM_THREADS": "1"}
@@ -130,7 +130,7 @@ def test_summary_rows_are_the_scenes_and_their_mean(first):
         assert key in e0[section] and key not in e1.get(section, {})
         assert rows[1][f"{section}.{key}"] == "" and float(rows[2][f"{section}.{key}"]) == pytest.approx(e0[section][key])
     # pooled AP = the ScanNet benchmark port run on both scenes' per-vertex predictions at once
-    from cues3d_ns import metrics
+    from cues3d_ns.core import metrics
 
     scans = []
     for e in (e0, e1):
@@ -279,7 +279,7 @@ def test_documented_commands_parse():
 
 def test_log_parsing():
     """What the tasks read from a command's output: the line naming the problem, and nerfstudio's step lines."""
-    from cues3d_ns.batch import _STEP_RE, _problem_line
+    from cues3d_ns.runs.batch import _STEP_RE, _problem_line
 
     log = ("loading...\n\x1b[1mcues3d: bad input: /d/instances/a.png: instance mask has 3 channels (RGB)\x1b[0m\n"
            "────────\n")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from cues3d_ns.clip_features import (
+from cues3d_ns.core.clip_features import (
     GREY,
     ClipWeightsError,
     class_prompts,
@@ -160,8 +160,8 @@ def test_clip_votes_thresholds_and_queries(tiny_clip):
 def test_missing_clip_extra_is_one_line_with_the_pip_command(monkeypatch):
     import sys
 
-    from cues3d_ns.clip_features import _import_open_clip
-    from cues3d_ns.extras import MissingExtraError
+    from cues3d_ns.core.clip_features import _import_open_clip
+    from cues3d_ns.core.extras import MissingExtraError
 
     monkeypatch.setitem(sys.modules, "open_clip", None)  # as if the [clip] extra were not installed
     with pytest.raises(MissingExtraError, match=r"needs the optional \[clip\] extra: pip install 'open_clip_torch==2\.32\.0'"):
@@ -172,7 +172,7 @@ def test_extras_pins_are_the_pyproject_extras():
     """The pip line a missing extra prints is the requirement pyproject.toml declares for that extra."""
     import tomllib
 
-    from cues3d_ns.extras import EXTRAS
+    from cues3d_ns.core.extras import EXTRAS
 
     extras = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     for name, (_, requirement) in EXTRAS.items():

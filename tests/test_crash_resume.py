@@ -29,7 +29,7 @@ import pytest
 import torch
 
 import cues3d_ns  # noqa: F401  (registers numpy scalars for torch.load(weights_only=True))
-from cues3d_ns import safe_io
+from cues3d_ns.io import safe_io
 
 BIN = Path(sys.executable).parent
 # One thread: bit-identical CPU training in every process (and the cores stay free for others).
@@ -43,7 +43,7 @@ def _train_args():
             "--pipeline.datamanager.train-num-rays-per-batch", "256"]
     from dataclasses import fields
 
-    from cues3d_ns.datamanager import Cues3DDataManagerConfig
+    from cues3d_ns.method.datamanager import Cues3DDataManagerConfig
 
     if "instance_rays_per_batch" in {f.name for f in fields(Cues3DDataManagerConfig)}:  # phase-1 instance batch
         args += ["--pipeline.datamanager.instance-rays-per-batch", "256"]
@@ -241,7 +241,7 @@ def test_voting_error_never_costs_the_final_checkpoint(monkeypatch, tmp_path, ca
 
     from nerfstudio.engine.trainer import Trainer
 
-    from cues3d_ns.trainer import Cues3DTrainer
+    from cues3d_ns.method.trainer import Cues3DTrainer
 
     saved = []
     monkeypatch.setattr(Trainer, "_after_train", lambda self: saved.append(self.step))  # saves the final checkpoint

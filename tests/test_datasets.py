@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cues3d_ns import datasets as ds
-from cues3d_ns.datasets import (
+from cues3d_ns.data.convert import common as ds
+from cues3d_ns.data.convert.common import (
     DatasetError,
     convert_replica,
     convert_scannet,

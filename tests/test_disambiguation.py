@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cues3d_ns.disambiguation import (
+from cues3d_ns.core.disambiguation import (
     DisambiguationStats,
     absorb_unsupported,
     disambiguate,

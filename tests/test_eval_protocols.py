@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cues3d_ns import evaluation as ev
-from cues3d_ns.label_io import LabelDataError
+from cues3d_ns.runs import evaluate as ev
+from cues3d_ns.io.label_io import LabelDataError
 
 CLASSES = [{"id": 0, "name": "unlabeled", "stuff": False}, {"id": 1, "name": "wall", "stuff": True},
            {"id": 5, "name": "chair", "stuff": False}, {"id": 6, "name": "table", "stuff": False}]
@@ -145,7 +145,7 @@ def _held_out(scene: Path):
 
 @pytest.fixture(scope="module")
 def synth_scene(tmp_path_factory):
-    from cues3d_ns.synth import generate_scene
+    from cues3d_ns.data.synth import generate_scene
 
     scene = tmp_path_factory.mktemp("synth") / "scene"
     generate_scene(scene, frames=20, width=80, height=60, progress=False)
@@ -169,7 +169,7 @@ def _eval(**kw):
 def test_perfect_maps_score_on_the_projected_vertices(synth_scene, tmp_path):
     """GT instance maps as the held-out renders: AP >= 0.90 on the vertices the projection labels. This checks
     poses, intrinsics, depth units (mm) and pixel centres end to end; the fill and superpoints rows come along."""
-    from cues3d_ns.superpoints import read_mesh, segment_mesh, write_segs_json
+    from cues3d_ns.core.superpoints import read_mesh, segment_mesh, write_segs_json
 
     preds = _perfect_maps(synth_scene, tmp_path / "preds")
     xyz, tri = read_mesh(synth_scene / "gt" / "mesh.ply")
@@ -188,13 +188,13 @@ def test_perfect_maps_score_on_the_projected_vertices(synth_scene, tmp_path):
     saved = json.loads((tmp_path / "eval.json").read_text())
     assert saved["3d_sensor_depth"]["ap_subset"] == pytest.approx(row["ap_subset"])
     # each 3D row keeps its per-vertex predictions, so a multi-scene summary can pool AP as the benchmark does
-    from cues3d_ns.metrics import scannet_instance_ap_scenes
+    from cues3d_ns.core.metrics import scannet_instance_ap_scenes
 
     z = np.load(row["predictions_file"])
     scene = {"gt_labels": z["gt_labels"], "pred_masks": [z["instance"] == i for i in z["instance_ids"]],
              "pred_scores": z["instance_scores"]}
     assert scannet_instance_ap_scenes([scene], valid_class_ids=z["valid_class_ids"])["ap"] == pytest.approx(row["ap"])
-    from cues3d_ns.eval_summary import pooled_ap
+    from cues3d_ns.runs.eval_summary import pooled_ap
 
     assert pooled_ap([saved["3d_sensor_depth"]["ap_matches"]])["ap"] == pytest.approx(row["ap"])
     fig = cv2.imread(res["figure"])
@@ -208,7 +208,7 @@ def _vote_agreement(scene: Path, gt: Path, max_median_distance: float = 0.02) ->
     """Fraction of the back-projected pixels (perfect maps) that land on a GT vertex of their own instance."""
     from scipy.spatial import cKDTree
 
-    from cues3d_ns.export import ply_points
+    from cues3d_ns.io.export import ply_points
 
     xyz = ply_points(scene / "gt" / "points.ply")
     inst = np.loadtxt(scene / "gt" / "points_labels.txt", dtype=np.int64) % 1000
@@ -232,7 +232,7 @@ def test_votes_agree_with_the_gt_vertex_labels(synth_scene):
 
 def test_depth_camera_with_its_own_intrinsics(synth_scene, tmp_path):
     """ScanNet-style: depth at another resolution than the colour frames, with gt/depth/intrinsics.json."""
-    from cues3d_ns.synth import build_scene, intrinsics, render_frame
+    from cues3d_ns.data.synth import build_scene, intrinsics, render_frame
 
     gt = tmp_path / "gt"
     shutil.copytree(synth_scene / "gt", gt)

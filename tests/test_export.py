@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cues3d_ns import export as ex
-from cues3d_ns.inference import instance_scores, to_input_frame, to_model_frame, visible_pixels, voxel_majority
+from cues3d_ns.io import export as ex
+from cues3d_ns.runs.session import instance_scores, to_input_frame, to_model_frame, visible_pixels, voxel_majority
 
 
 def test_ply_roundtrip_with_labels(tmp_path):
@@ -122,7 +122,7 @@ def test_scannet_export_speaks_the_benchmark_ids(tmp_path):
     """Our class indices (classes.txt order) become NYU40 ids in <scene>.txt, as the official evaluator reads it."""
     import json
 
-    from cues3d_ns.datasets import SCANNET20_IDS, SCANNET20_NAMES
+    from cues3d_ns.data.convert.common import SCANNET20_IDS, SCANNET20_NAMES
 
     names = ["unlabeled", *SCANNET20_NAMES]
     classes = [{"id": i, "name": n, "stuff": n in ("wall", "floor")} for i, n in enumerate(names)]

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from cues3d_ns.grouping_metrics import (
+from cues3d_ns.core.grouping_metrics import (
     adjusted_rand_score,
     contingency_table,
     grouping_scores,

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import torch
 
-from cues3d_ns import input_checks
-from cues3d_ns.label_io import LabelDataError
-from cues3d_ns.label_store import LabelStore
+from cues3d_ns.data import input_checks
+from cues3d_ns.io.label_io import LabelDataError
+from cues3d_ns.method.state import LabelStore
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200"}

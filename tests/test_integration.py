@@ -320,7 +320,7 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     assert m.dtype == np.uint16 and m.shape == (48, 64)
     assert len(list((labels / "semantic").glob("*.png"))) == 2 and len(list((labels / "instance_color").glob("*.png"))) == 2
 
-    from cues3d_ns.export import read_ply
+    from cues3d_ns.io.export import read_ply
 
     fused = tmp_path / "fused.ply"
     # --crop-margin -1: an 8-step model's surfaces are mostly floaters outside the camera box.
@@ -329,7 +329,7 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     v = read_ply(fused)
     assert {"x", "y", "z", "red", "instance", "semantic"} <= set(v) and len(v["x"]) > 100
     assert np.isfinite(np.stack([v["x"], v["y"], v["z"]], 1)).all()  # frame round trip: tests/test_export.py
-    from cues3d_ns.palette import colorize_ids
+    from cues3d_ns.core.palette import colorize_ids
 
     assert np.array_equal(np.stack([v["red"], v["green"], v["blue"]], 1), colorize_ids(v["instance"], 200))
 
@@ -392,7 +392,7 @@ def test_clip_vote_and_query_with_random_weights(trained, tmp_path):
     # The viewer's text box: same ranking as the CLI (features stored in the checkpoint by `cues3d query`).
     from types import SimpleNamespace
 
-    from cues3d_ns.inference import load_pipeline
+    from cues3d_ns.runs.session import load_pipeline
 
     _, pipeline, _ = load_pipeline(copy / "config.yml", test_mode="inference")
     controls = pipeline.model.viewer_controls
@@ -412,7 +412,7 @@ def test_viewer_outputs_and_click_selection(trained):
     click through a pixel selects the instance rendered at that pixel and highlights it."""
     from nerfstudio.viewer.viewer_elements import ViewerClick
 
-    from cues3d_ns.inference import load_pipeline
+    from cues3d_ns.runs.session import load_pipeline
 
     run_dir, _ = trained
     _, pipeline, _ = load_pipeline(run_dir / "config.yml", test_mode="inference")

@@ -1,4 +1,4 @@
-"""Validation and loading of user label maps (cues3d_ns.label_io) and the checkpointed store."""
+"""Validation and loading of user label maps (cues3d_ns.io.label_io) and the checkpointed store."""
 
 import json
 import logging
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from cues3d_ns import label_io
-from cues3d_ns.label_io import LabelDataError
-from cues3d_ns.label_store import LabelStore
+from cues3d_ns.io import label_io
+from cues3d_ns.io.label_io import LabelDataError
+from cues3d_ns.method.state import LabelStore
 
 
 def _write(path, array):
@@ -110,7 +110,7 @@ def test_label_store_lookup_and_checkpoint_roundtrip():
 
 
 def test_semantic_state_loads_into_an_empty_model():
-    from cues3d_ns.semantic_state import SemanticState
+    from cues3d_ns.method.semantic_state import SemanticState
 
     a = SemanticState(10)
     a.set(np.arange(10) % 3, np.linspace(0, 1, 10), ["unlabeled", "wall", "chair"], np.eye(3), [1])

@@ -1,11 +1,11 @@
-"""Phase-1 Hungarian loss and phase-3 cross-entropy (cues3d_ns.losses)."""
+"""Phase-1 Hungarian loss and phase-3 cross-entropy (cues3d_ns.core.losses)."""
 
 import math
 
 import pytest
 import torch
 
-from cues3d_ns.losses import hungarian_costs, hungarian_instance_loss, instance_cross_entropy
+from cues3d_ns.core.losses import hungarian_costs, hungarian_instance_loss, instance_cross_entropy
 
 
 def _batch(num_rays=256, num_slots=20, num_masks=5, seed=0):

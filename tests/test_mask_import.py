@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cues3d_ns.mask_import import (
+from cues3d_ns.data.masks import (
     MaskImportError,
     import_masks,
     paint_masks,
@@ -275,7 +275,7 @@ def _stub_generator(calls: list, fail_at=None):
 
 
 def test_generate_masks_writes_each_frame_and_resumes_where_it_stopped(tmp_path):
-    from cues3d_ns.mask_import import RUN_STATE_NAME, generate_masks
+    from cues3d_ns.data.masks import RUN_STATE_NAME, generate_masks
 
     data = _four_frame_scene(tmp_path)
     before = (data / "transforms.json").read_text()
@@ -311,8 +311,8 @@ def test_sam_device_default_and_missing_extra(scene, tmp_path, monkeypatch):
 
     import torch
 
-    from cues3d_ns import mask_import
-    from cues3d_ns.extras import MissingExtraError
+    from cues3d_ns.data import masks
+    from cues3d_ns.core.extras import MissingExtraError
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert mask_import.default_device() == "cuda"

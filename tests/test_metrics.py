@@ -1,4 +1,4 @@
-"""Hand-computed cases for cues3d_ns.metrics (ScanNet instance AP, PQ^scene, mIoU/mAcc).
+"""Hand-computed cases for cues3d_ns.core.metrics (ScanNet instance AP, PQ^scene, mIoU/mAcc).
 
 Every expected value below is worked out by hand in the comments, following the benchmark /
 Panoptic Lifting code paths the module ports.
@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from cues3d_ns.metrics import (
+from cues3d_ns.core.metrics import (
     SCANNET_OVERLAPS,
     confusion_matrix,
     instance_recall_by_size,

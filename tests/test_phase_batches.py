@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from cues3d_ns.datamanager import sample_labelled_pixels
-from cues3d_ns.mask_extraction import drop_small_pieces, erode_masks, resize_labels, usable_depth
+from cues3d_ns.method.datamanager import sample_labelled_pixels
+from cues3d_ns.core.mask_extraction import drop_small_pieces, erode_masks, resize_labels, usable_depth
 
 
 # ---------------------------------------------------------------------- instance rays of one image
@@ -47,7 +47,7 @@ def pipeline(tmp_path_factory):
     from unittest import mock
 
     from cues3d_ns.cli import train_config
-    from cues3d_ns.synth import generate_scene
+    from cues3d_ns.data.synth import generate_scene
 
     scene = tmp_path_factory.mktemp("scene")
     generate_scene(scene, frames=12, width=64, height=48, progress=False)
@@ -60,7 +60,7 @@ def pipeline(tmp_path_factory):
 
 
 def test_phase1_rgb_rays_come_from_several_images_and_instance_rays_from_one(pipeline):
-    from cues3d_ns.datamanager import INSTANCE_INDICES, INSTANCE_RAY_BUNDLE
+    from cues3d_ns.method.datamanager import INSTANCE_INDICES, INSTANCE_RAY_BUNDLE
 
     pipeline.labels.phase.fill_(1)
     images_seen = set()
@@ -91,7 +91,7 @@ def test_phase1_step_trains_the_instance_head_on_the_instance_batch_only(pipelin
 
 
 def test_phase3_uses_the_all_image_batch_with_cross_entropy(pipeline):
-    from cues3d_ns.datamanager import INSTANCE_RAY_BUNDLE
+    from cues3d_ns.method.datamanager import INSTANCE_RAY_BUNDLE
 
     pipeline.labels.phase.fill_(3)
     try:

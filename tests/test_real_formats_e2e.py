@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
-from cues3d_ns.datasets import SCANNET20_NAMES
+from cues3d_ns.data.convert.common import SCANNET20_NAMES
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200"}
@@ -199,7 +199,7 @@ def test_convert_round_trips_cameras(converted, synth):
         assert abs(K["cx"] - 32) < 1 and abs(K["cy"] - 24) < 1
 
     # Geometry, not just numbers: rendering the room with the converted camera gives the converted image.
-    from cues3d_ns.synth import build_scene, render_frame
+    from cues3d_ns.data.synth import build_scene, render_frame
 
     scene = build_scene("basic")  # the fixture's layout
     shifts, errors = [], []
@@ -249,7 +249,7 @@ def test_convert_writes_gt_in_the_dataset_label_set(converted, synth):
     if fmt == "replica":
         assert not (dst / "gt" / "points.ply").exists()
         return
-    from cues3d_ns.export import read_ply
+    from cues3d_ns.io.export import read_ply
 
     v = read_ply(dst / "gt" / "points.ply")
     np.testing.assert_allclose(np.stack([v["x"], v["y"], v["z"]], 1), synth.xyz)

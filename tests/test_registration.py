@@ -38,7 +38,7 @@ def test_tiny_keeps_phase_proportions_and_thresholds():
 
 
 def test_instance_field_is_four_hidden_layers_of_256():
-    from cues3d_ns.instance_field import InstanceField
+    from cues3d_ns.method.instance_field import InstanceField
 
     field = InstanceField(num_instances=200, num_layers=5, layer_width=256, num_levels=4, log2_hashmap_size=12,
                           aabb=torch.tensor([[-1.0, -1, -1], [1, 1, 1]]), implementation="torch")
@@ -51,7 +51,7 @@ def test_instance_field_maps_positions_into_the_unit_cube_of_its_grid():
     [-2, 2], so three quarters of the grid were never used and positions outside [0, 1] wrapped)."""
     from nerfstudio.field_components.spatial_distortions import SceneContraction
 
-    from cues3d_ns.instance_field import InstanceField
+    from cues3d_ns.method.instance_field import InstanceField
 
     aabb = torch.tensor([[-3.0, -1, 0], [1, 1, 2]])
     corners = torch.tensor([[-3.0, -1, 0], [1, 1, 2], [-1, 0, 1]])
@@ -117,7 +117,7 @@ def test_disambiguate_overrides_are_pipeline_fields():
     import dataclasses
 
     from cues3d_ns.cli import Disambiguate
-    from cues3d_ns.pipeline import Cues3DPipelineConfig
+    from cues3d_ns.method.pipeline import Cues3DPipelineConfig
 
     pipeline_fields = {f.name for f in dataclasses.fields(Cues3DPipelineConfig)}
     overrides = {f.name for f in dataclasses.fields(Disambiguate)} - {"load_config", "output"}

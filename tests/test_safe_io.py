@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from cues3d_ns import safe_io
-from cues3d_ns.label_io import LabelDataError
+from cues3d_ns.io import safe_io
+from cues3d_ns.io.label_io import LabelDataError
 
 
 def _no_temporaries(folder: Path) -> None:
@@ -170,7 +170,7 @@ def _mask_scene(tmp_path):
 
 
 def test_masks_import_refuses_its_own_output_as_source(tmp_path):
-    from cues3d_ns.mask_import import MaskImportError, import_masks
+    from cues3d_ns.data.masks import MaskImportError, import_masks
 
     scene = _mask_scene(tmp_path)
     (scene / "instances").mkdir()
@@ -185,7 +185,7 @@ def test_masks_import_refuses_its_own_output_as_source(tmp_path):
 
 
 def test_masks_import_overwrite_replaces_a_symlink_not_the_linked_source(tmp_path):
-    from cues3d_ns.mask_import import import_masks
+    from cues3d_ns.data.masks import import_masks
 
     scene = _mask_scene(tmp_path)
     src = tmp_path / "segmenter"

@@ -6,9 +6,9 @@ import time
 import numpy as np
 import pytest
 
-from cues3d_ns import semantics
-from cues3d_ns.palette import instance_palette
-from cues3d_ns.semantics import (
+from cues3d_ns.core import semantics
+from cues3d_ns.core.palette import instance_palette
+from cues3d_ns.core.semantics import (
     DEFAULT_STUFF,
     colorize_panoptic,
     colorize_semantic,

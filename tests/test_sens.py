@@ -2,7 +2,7 @@
 
 The fixture is tests/real_format_writers.py's raw ScanNet scene (a 12-frame ``cues3d synth`` room), whose
 ``scene0000_00.sens`` is written there field by field with ``struct`` in SensorData.py's order — not with
-``cues3d_ns.sens`` — and holds the very JPEG bytes, depth and poses of the exported color/, depth/, pose/ folders.
+``cues3d_ns.data.sens`` — and holds the very JPEG bytes, depth and poses of the exported color/, depth/, pose/ folders.
 """
 
 from __future__ import annotations
@@ -19,15 +19,15 @@ import numpy as np
 import pytest
 
 import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
-from cues3d_ns.datasets import DatasetError, convert_scannet
-from cues3d_ns.sens import SensError, SensFile, SensHeader, write_sens
+from cues3d_ns.data.convert.common import DatasetError, convert_scannet
+from cues3d_ns.data.sens import SensError, SensFile, SensHeader, write_sens
 
 EXPORT = ("color", "depth", "pose", "intrinsic")
 
 
 @pytest.fixture(scope="module")
 def raw(tmp_path_factory):
-    from cues3d_ns.synth import generate_scene
+    from cues3d_ns.data.synth import generate_scene
 
     out = tmp_path_factory.mktemp("synth")
     generate_scene(out, frames=12, width=64, height=48, progress=False, layout="basic")  # the classes rfw maps

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from cues3d_ns import superpoints as sp
+from cues3d_ns.core import superpoints as sp
 
 
 def grid(nu: int, nv: int, fold_at=None, step: float = 0.1, convex: bool = False):
@@ -82,7 +82,7 @@ def test_mesh_files_roundtrip_and_errors(tmp_path):
         "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
     x3, t3 = sp.read_mesh(tmp_path / "a.ply")
     assert t3.tolist() == [[0, 1, 2]] and x3.shape == (3, 3)
-    from cues3d_ns.export import write_ply
+    from cues3d_ns.io.export import write_ply
 
     write_ply(tmp_path / "pts.ply", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})
     with pytest.raises(sp.SuperpointError, match=r"pts\.ply: the PLY has no faces"):
@@ -126,8 +126,8 @@ def test_pool_labels_takes_the_majority_of_labelled_vertices():
 
 
 def test_synth_mesh_shares_the_evaluated_vertices_and_its_superpoints_are_pure(tmp_path):
-    from cues3d_ns.export import ply_points
-    from cues3d_ns.synth import generate_scene
+    from cues3d_ns.io.export import ply_points
+    from cues3d_ns.data.synth import generate_scene
 
     scene = tmp_path / "s"
     generate_scene(scene, frames=2, width=32, height=24, progress=False)

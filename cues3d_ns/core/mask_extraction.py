@@ -1,0 +1,207 @@
+"""Phase 2, first half: NeRF-rendered 3D masks (paper Sec. 3.3.1) and the ID correction M̃ (no nerfstudio imports).
+
+Per training view n the model renders a depth map D_n and an instance map M̄_n (consistent IDs, rough masks);
+the 2D masks M_n (accurate, inconsistent IDs) are each filled with the rendered ID they overlap most (M̂_n, paper
+Eq. 4), and each mask's pixels are back-projected with D_n into the model's world frame. Masks are then grouped
+by their M̂ ID for disambiguation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Sequence, Tuple
+
+import numpy as np
+
+
+def majority_rendered_ids(mask_map: np.ndarray, rendered_ids: np.ndarray, ignore_zero: bool = False,
+                          empty: int = 0) -> np.ndarray:
+    """For every mask t of ``mask_map`` (1..T), the rendered ID u with the largest overlap (paper Eq. 4).
+
+    Returns an array ``out`` of length T + 1 with ``out[t] = argmax_u |[M̄ = u] ∩ [M = t]|`` (ties → smaller u);
+    ``out[0] = 0``. With ``ignore_zero`` the value 0 of ``rendered_ids`` never wins (used to find a mask's
+    ground-truth object, where 0 is "unannotated"). Masks with no (counted) pixels get ``empty``.
+    """
+    t = mask_map.ravel().astype(np.int64)
+    u = rendered_ids.ravel().astype(np.int64)
+    num_t = int(t.max(initial=0)) + 1
+    num_u = int(u.max(initial=0)) + 1
+    counts = np.bincount(t * num_u + u, minlength=num_t * num_u).reshape(num_t, num_u)
+    if ignore_zero:
+        counts[:, 0] = 0
+    out = counts.argmax(axis=1)  # argmax returns the first maximum → the smaller ID on ties
+    out[counts.sum(axis=1) == 0] = empty
+    out[0] = 0
+    return out
+
+
+def mask_gt_objects(masks: "MaskSet", mask_maps: Sequence[np.ndarray], gt_maps: Sequence[np.ndarray]) -> np.ndarray:
+    """The ground-truth object of every mask of ``masks`` (majority GT instance, -1 if it covers none).
+
+    Used to score the grouping before/after disambiguation with ARI/NMI (paper Tab. 7); -1 masks form one
+    cluster in :func:`cues3d_ns.core.grouping_metrics.grouping_scores`.
+    """
+    lut = {}
+    out = np.full(len(masks), -1, dtype=np.int64)
+    for i, (frame, mask_id) in enumerate(zip(masks.frame, masks.mask_id)):
+        if frame not in lut:
+            lut[frame] = majority_rendered_ids(mask_maps[frame], gt_maps[frame], ignore_zero=True, empty=-1)
+        out[i] = lut[frame][mask_id]
+    return out
+
+
+@dataclass
+class MaskSet:
+    """All 2D masks of the training views as 3D point sets, in frame order (the input of ``disambiguate``)."""
+
+    points: List[np.ndarray] = field(default_factory=list)
+    """(Q_l, 3) float32 points of each mask, in the model's frame."""
+    group_ids: List[int] = field(default_factory=list)
+    """Rendered (M̂) ID of each mask."""
+    frame: List[int] = field(default_factory=list)
+    """Training image index of each mask."""
+    mask_id: List[int] = field(default_factory=list)
+    """ID of the mask in that image's label map."""
+    area: List[int] = field(default_factory=list)
+    """Pixel count of the mask."""
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def add_frame(self, frame: int, mask_map: np.ndarray, rendered_ids: np.ndarray, points: np.ndarray,
+                  valid: np.ndarray | None = None, voxel_size: float | None = None) -> None:
+        """Add the masks of one view.
+
+        Args:
+            mask_map: (H, W) per-image mask IDs (0 = none).
+            rendered_ids: (H, W) rendered instance argmax.
+            points: (H, W, 3) back-projected surface point of every pixel.
+            valid: optional (H, W) bool of pixels with a usable depth (e.g. enough opacity).
+            voxel_size: if given, keep one point (the voxel mean) per occupied voxel per mask already here, which
+                bounds memory for hundreds of 640x480 views. ``disambiguate`` voxelizes with the same grid, so the
+                occupied voxels are identical; only its count-weighted means become unweighted means of these.
+        """
+        from cues3d_ns.core.disambiguation import voxel_downsample  # local: keep this module importable alone
+
+        majority = majority_rendered_ids(mask_map, rendered_ids)
+        flat_ids = mask_map.ravel().astype(np.int64)
+        flat_pts = points.reshape(-1, 3).astype(np.float32)
+        keep = flat_ids > 0
+        if valid is not None:
+            keep &= valid.ravel()
+        order = np.argsort(flat_ids[keep], kind="stable")
+        ids_sorted = flat_ids[keep][order]
+        pts_sorted = flat_pts[keep][order]
+        present, starts = np.unique(ids_sorted, return_index=True)
+        ends = np.append(starts[1:], len(ids_sorted))
+        areas = np.bincount(flat_ids, minlength=len(majority))
+        for t, s, e in zip(present.tolist(), starts.tolist(), ends.tolist()):
+            pts = pts_sorted[s:e]
+            if voxel_size:
+                pts = voxel_downsample(pts, voxel_size).astype(np.float32)
+            self.points.append(pts)
+            self.group_ids.append(int(majority[t]))
+            self.frame.append(frame)
+            self.mask_id.append(t)
+            self.area.append(int(areas[t]))
+
+
+def corrected_maps(
+    mask_maps: Sequence[np.ndarray],
+    masks: MaskSet,
+    new_ids: np.ndarray,
+    max_instances: int,
+) -> Tuple[List[np.ndarray], dict]:
+    """Rewrite the per-image maps into M̃ with globally unique IDs 1..K, K <= ``max_instances``.
+
+    Instances are numbered by decreasing total pixel area over all views, and only the ``max_instances`` largest
+    are kept (the others' pixels become 0, i.e. unlabeled), because the field has only U - 1 non-empty slots.
+    Masks that were not in ``masks`` (no valid pixel) also become 0.
+    """
+    new_ids = np.asarray(new_ids, dtype=np.int64)
+    areas = np.asarray(masks.area, dtype=np.int64)
+    unique_ids, inverse = np.unique(new_ids, return_inverse=True)
+    total_area = np.bincount(inverse, weights=areas, minlength=len(unique_ids))
+    order = np.lexsort((unique_ids, -total_area))  # largest first, ties by ID: deterministic
+    rank = np.empty(len(unique_ids), dtype=np.int64)
+    rank[order] = np.arange(1, len(unique_ids) + 1)
+    global_ids = rank[inverse]
+    global_ids[global_ids > max_instances] = 0
+
+    lut_by_frame = {}
+    for frame, mask_id, gid in zip(masks.frame, masks.mask_id, global_ids.tolist()):
+        lut_by_frame.setdefault(frame, {})[mask_id] = gid
+    out = []
+    for n, m in enumerate(mask_maps):
+        lut = np.zeros(int(m.max(initial=0)) + 1, dtype=np.int16)
+        for mask_id, gid in lut_by_frame.get(n, {}).items():
+            lut[mask_id] = gid
+        out.append(lut[m.astype(np.int64)])
+    stats = {
+        "instances": int(min(len(unique_ids), max_instances)),
+        "instances_before_cap": int(len(unique_ids)),
+        "instances_dropped": int(max(0, len(unique_ids) - max_instances)),
+    }
+    return out, stats
+
+
+# ---------------------------------------------------------------------------------------------- pixel filters
+# Which pixels of a 2D mask become 3D points (phase 2). Each filter only removes points: the 2D label maps that
+# are rewritten into M̃ keep every pixel of every mask.
+
+
+def drop_small_pieces(mask_map: np.ndarray, min_pixels: int) -> np.ndarray:
+    """``mask_map`` with every 8-connected piece of a mask smaller than ``min_pixels`` set to 0.
+
+    A segmenter's mask often has specks far from its body (another object seen through a gap, a reflection);
+    back-projected they land elsewhere in 3D and spoil the mask's overlap with its other views. The authors drop
+    pieces under 50 pixels (at 640x480) before back-projection.
+    """
+    import cv2
+
+    out = mask_map.copy()
+    if min_pixels <= 1:
+        return out
+    for t in np.unique(mask_map):
+        if t == 0:
+            continue
+        binary = (mask_map == t).astype(np.uint8)
+        count, pieces, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
+        small = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] < min_pixels) + 1
+        if len(small):
+            out[np.isin(pieces, small)] = 0
+    return out
+
+
+def erode_masks(mask_map: np.ndarray, pixels: int) -> np.ndarray:
+    """``mask_map`` with each mask shrunk by ``pixels``: a pixel keeps its ID only if every pixel within
+    ``pixels`` (Chebyshev distance) has the same ID. Mask boundaries are where the depth of a pixel most often
+    belongs to the object behind."""
+    import cv2
+
+    if pixels <= 0:
+        return mask_map.copy()
+    kernel = np.ones((2 * pixels + 1, 2 * pixels + 1), np.uint8)
+    m = mask_map.astype(np.uint16)
+    same = (cv2.erode(m, kernel) == m) & (cv2.dilate(m, kernel) == m)
+    return np.where(same, mask_map, 0).astype(mask_map.dtype)
+
+
+def usable_depth(accumulation: np.ndarray, depth: np.ndarray, expected_depth: np.ndarray, min_accumulation: float,
+                 max_depth_gap: float = 0.0) -> np.ndarray:
+    """Pixels whose rendered depth is a surface: opacity ≥ ``min_accumulation`` and, when ``max_depth_gap`` > 0,
+    median and expected depth within ``max_depth_gap`` of each other (they disagree where a ray's weight is split
+    between a surface and a floater or the background, so neither depth is the surface)."""
+    keep = accumulation >= min_accumulation
+    if max_depth_gap > 0:
+        keep &= np.abs(depth - expected_depth) <= max_depth_gap
+    return keep
+
+
+def resize_labels(mask_map: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Nearest-neighbour resize of a label map (phase 2 at a reduced resolution)."""
+    import cv2
+
+    if mask_map.shape == (height, width):
+        return mask_map
+    return cv2.resize(mask_map.astype(np.uint16), (width, height), interpolation=cv2.INTER_NEAREST).astype(mask_map.dtype)

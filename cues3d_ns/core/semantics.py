@@ -1,0 +1,320 @@
+"""Multi-view semantic voting for the 3D instances (paper Sec. 3.5), plus things/stuff and panoptic maps.
+
+After training, every training view n has a corrected instance map M̃_n with globally unique IDs 1..K (0 = none)
+and, from a 2D open-vocabulary segmenter, a semantic map S_n with classes 1..C-1 (0 = none). Per view, every
+instance u present in M̃_n votes **once** for the class it overlaps most,
+
+    ĉ = argmax_c |{M̃_n == u} ∩ {S_n == c}|,      V_n(u, ĉ) = 1,
+
+and the votes are summed over views, V = Σ_n V_n. Each instance takes the class with the most votes. A single vote
+per view (rather than per pixel) is the point of the paper's scheme: a view in which an object is large cannot
+outvote several views that see it correctly, and a class that is wrong in a minority of views loses.
+
+Conventions (shared with ``label_io`` and ``classes.txt``): class 0 is "none/unlabeled" and never receives votes;
+instance 0 is "no instance" and never votes; ``V`` has shape (K+1, C), row/column 0 included so that indices are
+IDs. Ties go to the smaller class ID, instances without votes get class 0.
+
+Things and stuff (for panoptic output, ScanNet convention): "wall", "floor" and "ceiling" are stuff. All pixels of
+one stuff class form a single segment whatever instance they belong to (the 3D field may split a wall into several
+instances; panoptic quality must not penalise that); things keep their instance IDs.
+
+Only numpy here: this module is used by training-time code, by ns-viewer/ns-render glue and by evaluation.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from cues3d_ns.io import safe_io
+from cues3d_ns.io.label_io import read_class_names
+from cues3d_ns.core.palette import colorize_ids
+
+__all__ = [
+    "DEFAULT_STUFF",
+    "PANOPTIC_LABEL_DIVISOR",
+    "SemanticVotes",
+    "add_votes",
+    "colorize_panoptic",
+    "colorize_semantic",
+    "instance_class_confidence",
+    "instance_classes",
+    "load_class_names",
+    "load_votes",
+    "panoptic_map",
+    "panoptic_segment_ids",
+    "save_votes",
+    "semantic_map",
+    "semantic_palette",
+    "stuff_class_ids",
+    "view_votes",
+    "voting_matrix",
+]
+
+#: Stuff classes in the ScanNet convention; every other class is a thing.
+DEFAULT_STUFF: Tuple[str, ...] = ("wall", "floor", "ceiling")
+
+#: ``segment id = class * PANOPTIC_LABEL_DIVISOR + instance`` (panopticapi / Cityscapes convention). Stuff segments
+#: have instance 0, so a stuff class c gets the stable segment id ``c * 1000``.
+PANOPTIC_LABEL_DIVISOR = 1000
+
+load_class_names = read_class_names  # re-exported: ``classes.txt``, line i is class i, line 0 'unlabeled'
+
+
+# ---------------------------------------------------------------------------------------------------- voting
+def _check_ids(array: np.ndarray, upper: int, what: str, view: int) -> None:
+    """Out-of-range IDs are a data error (wrong class list / wrong K); say so instead of voting garbage."""
+    if array.size == 0:
+        return
+    lo, hi = int(array.min()), int(array.max())
+    if lo < 0 or hi > upper:
+        raise ValueError(f"view {view}: {what} map has IDs in [{lo}, {hi}], expected 0..{upper}")
+
+
+def view_votes(
+    instance_map: np.ndarray,
+    sem_map: np.ndarray,
+    num_instances: int,
+    num_classes: int,
+    ignore_class: Optional[int] = 0,
+    view: int = 0,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """The votes of one view as (instance IDs, their class): one entry per instance that casts a vote.
+
+    An instance votes for the class it overlaps most in this view (ties → smaller class ID). Pixels of
+    ``ignore_class`` do not count, so an instance seen only over ignored pixels casts no vote.
+    """
+    inst = np.asarray(instance_map)
+    sem = np.asarray(sem_map)
+    if inst.shape != sem.shape:
+        raise ValueError(f"view {view}: instance map {inst.shape} and semantic map {sem.shape} differ in shape")
+    inst = inst.ravel().astype(np.int64, copy=False)
+    sem = sem.ravel().astype(np.int64, copy=False)
+    _check_ids(inst, num_instances, "instance", view)
+    _check_ids(sem, num_classes - 1, "semantic", view)
+    keep = inst > 0
+    if ignore_class is not None:
+        keep &= sem != ignore_class
+    # Joint histogram of (instance, class) over this view's pixels: one bincount instead of a loop over instances.
+    overlap = np.bincount(inst[keep] * num_classes + sem[keep], minlength=(num_instances + 1) * num_classes)
+    overlap = overlap.reshape(num_instances + 1, num_classes)
+    voters = np.flatnonzero(overlap.any(axis=1))
+    return voters, overlap[voters].argmax(axis=1)  # argmax takes the first maximum: ties → smaller class ID
+
+
+def add_votes(votes: np.ndarray, instance_ids: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
+    """``votes[u, c] += 1`` for every (u, c) pair, repeated pairs counted (in place; returns ``votes``)."""
+    np.add.at(votes, (np.asarray(instance_ids, np.int64), np.asarray(class_ids, np.int64)), 1)
+    return votes
+
+
+def voting_matrix(
+    instance_maps: Sequence[np.ndarray],
+    semantic_maps: Sequence[np.ndarray],
+    num_instances: int,
+    num_classes: int,
+    ignore_class: Optional[int] = 0,
+) -> np.ndarray:
+    """V = Σ_n V_n, shape (num_instances+1, num_classes) int64 (paper Sec. 3.5; see the module docstring).
+
+    Args:
+        instance_maps: per view, the corrected instance map M̃_n (IDs 0..num_instances, 0 = none).
+        semantic_maps: per view, the 2D semantic map S_n (classes 0..num_classes-1), same shape as M̃_n.
+        num_instances: K, the largest instance ID.
+        num_classes: C, the number of classes including class 0.
+        ignore_class: the "none" class whose pixels never count (None: every class counts).
+    """
+    if len(instance_maps) != len(semantic_maps):
+        raise ValueError(f"{len(instance_maps)} instance maps but {len(semantic_maps)} semantic maps")
+    votes = np.zeros((num_instances + 1, num_classes), dtype=np.int64)
+    for n, (inst, sem) in enumerate(zip(instance_maps, semantic_maps)):
+        voters, winners = view_votes(inst, sem, num_instances, num_classes, ignore_class, view=n)
+        votes[voters, winners] += 1  # voters are unique within a view: plain fancy-index increment is exact
+    return votes
+
+
+def instance_classes(votes: np.ndarray) -> np.ndarray:
+    """Majority class of each instance, shape (K+1,) int64; ties → smaller class ID; no votes → 0."""
+    votes = np.asarray(votes)
+    winner = votes.argmax(axis=1)
+    return np.where(votes.sum(axis=1) > 0, winner, 0).astype(np.int64)
+
+
+def instance_class_confidence(votes: np.ndarray) -> np.ndarray:
+    """Fraction of an instance's votes that went to its winning class, in [0, 1] (0 when it has no votes)."""
+    votes = np.asarray(votes, dtype=np.float64)
+    total = votes.sum(axis=1)
+    best = votes.max(axis=1) if votes.shape[1] else np.zeros(len(votes))
+    return np.where(total > 0, best / np.maximum(total, 1.0), 0.0).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------- things/stuff
+def stuff_class_ids(class_names: Sequence[str], stuff_names: Iterable[str] = DEFAULT_STUFF) -> List[int]:
+    """IDs of the classes whose name is a stuff name (case/whitespace-insensitive); absent names are skipped.
+
+    Class 0 ("unlabeled") is never stuff.
+    """
+    wanted = {s.strip().lower() for s in stuff_names}
+    return [i for i, name in enumerate(class_names) if i > 0 and name.strip().lower() in wanted]
+
+
+def semantic_map(instance_map: np.ndarray, inst_classes: np.ndarray) -> np.ndarray:
+    """Per-pixel class map from an instance map and the per-instance classes (a lookup; 0 stays 0)."""
+    inst = np.asarray(instance_map).astype(np.int64, copy=False)
+    table = np.asarray(inst_classes, dtype=np.int64)
+    if inst.size and (inst.min() < 0 or inst.max() >= len(table)):
+        raise ValueError(f"instance map has IDs in [{inst.min()}, {inst.max()}] but only {len(table)} classes given")
+    return table[inst]
+
+
+def panoptic_map(
+    instance_map: np.ndarray, inst_classes: np.ndarray, stuff_ids: Iterable[int]
+) -> Tuple[np.ndarray, np.ndarray]:
+    """(class map, panoptic instance map) — the representation PQ evaluation and rendering use.
+
+    * things: ``pan_inst`` = the global instance ID (each instance its own segment);
+    * stuff: ``pan_inst`` = 0, so all pixels of one stuff class are a single segment ``(class, 0)`` no matter how
+      many 3D instances they came from (two wall instances → one "wall" segment);
+    * pixels of no instance, or of an instance that got no class: class 0 and ``pan_inst`` 0 (void).
+
+    :func:`panoptic_segment_ids` folds the pair into one segment-ID map if a single channel is needed.
+    """
+    sem = semantic_map(instance_map, inst_classes)
+    inst = np.asarray(instance_map).astype(np.int64, copy=False)
+    stuff = np.asarray(sorted(set(int(s) for s in stuff_ids)), dtype=np.int64)
+    is_thing = (sem > 0) & ~np.isin(sem, stuff)
+    pan_inst = np.where(is_thing, inst, 0)
+    return sem, pan_inst
+
+
+def panoptic_segment_ids(
+    sem: np.ndarray, pan_inst: np.ndarray, label_divisor: int = PANOPTIC_LABEL_DIVISOR
+) -> np.ndarray:
+    """One int64 segment ID per pixel: ``class * label_divisor + instance`` (stuff: ``class * label_divisor``).
+
+    Requires instance IDs < ``label_divisor`` so that the class can be recovered (``id // label_divisor``).
+    """
+    pan_inst = np.asarray(pan_inst, dtype=np.int64)
+    if pan_inst.size and pan_inst.max() >= label_divisor:
+        raise ValueError(f"instance ID {pan_inst.max()} does not fit under label_divisor={label_divisor}")
+    return np.asarray(sem, dtype=np.int64) * label_divisor + pan_inst
+
+
+# ---------------------------------------------------------------------------------------------------- colours
+def semantic_palette(num_classes: int) -> np.ndarray:
+    """(num_classes, 3) float32 RGB in [0, 1], deterministic; class 0 ("unlabeled") is black.
+
+    Hues step by the golden ratio like :func:`cues3d_ns.core.palette.instance_palette`, but from another start and with
+    a softer saturation, so a class colour is rarely mistaken for an instance colour in panoptic renders.
+    """
+    colors = np.zeros((max(num_classes, 0), 3), dtype=np.float32)
+    for c in range(1, num_classes):
+        hue = (0.13 + c * 0.618033988749895) % 1.0
+        sat = 0.35 + 0.3 * ((c * 5) % 3) / 2.0
+        val = 0.8 + 0.2 * ((c * 2) % 3) / 2.0
+        colors[c] = colorsys.hsv_to_rgb(hue, sat, val)
+    return colors
+
+
+def colorize_semantic(sem: np.ndarray, num_classes: Optional[int] = None) -> np.ndarray:
+    """uint8 RGB image of a class map with :func:`semantic_palette` (classes beyond the palette become black)."""
+    sem = np.asarray(sem).astype(np.int64, copy=False)
+    n = int(num_classes if num_classes is not None else sem.max(initial=0) + 1)
+    palette = (semantic_palette(n) * 255).round().astype(np.uint8)
+    return palette[np.where((sem >= 0) & (sem < n), sem, 0)]
+
+
+def colorize_panoptic(
+    sem: np.ndarray, pan_inst: np.ndarray, num_classes: Optional[int] = None, num_instances: Optional[int] = None
+) -> np.ndarray:
+    """uint8 RGB of a panoptic pair: things in their instance colour (same as instance renders), stuff and void in
+    their class colour (void = black)."""
+    stuff_rgb = colorize_semantic(sem, num_classes)
+    pan_inst = np.asarray(pan_inst)
+    thing_rgb = colorize_ids(pan_inst, None if num_instances is None else num_instances + 1)
+    return np.where((pan_inst > 0)[..., None], thing_rgb, stuff_rgb)
+
+
+# ---------------------------------------------------------------------------------------------------- persistence
+@dataclass
+class SemanticVotes:
+    """The voting result of a run: what ns-viewer / ns-render / export need without the 2D maps."""
+
+    votes: np.ndarray  # (K+1, C) int64
+    class_names: List[str]  # C names, index = class ID
+    stuff_ids: List[int]
+    source: str = ""  # how the votes were made, e.g. "semantic-maps" or "clip:ViT-B-32"
+    embeddings: Optional[np.ndarray] = None  # optional (K+1, D) float32 per-instance features (open-vocab queries)
+
+    @property
+    def instance_classes(self) -> np.ndarray:
+        return instance_classes(self.votes)
+
+    @property
+    def confidence(self) -> np.ndarray:
+        return instance_class_confidence(self.votes)
+
+
+def _pair(path: Path) -> Tuple[Path, Path]:
+    """``x``, ``x.npz`` or ``x.json`` → (``x.npz``, ``x.json``)."""
+    path = Path(path)
+    stem = path.with_suffix("") if path.suffix in (".npz", ".json") else path
+    return stem.with_name(stem.name + ".npz"), stem.with_name(stem.name + ".json")
+
+
+def save_votes(
+    path: Path,
+    votes: np.ndarray,
+    class_names: Sequence[str],
+    stuff_ids: Iterable[int],
+    source: str = "",
+    embeddings: Optional[np.ndarray] = None,
+) -> Tuple[Path, Path]:
+    """Write ``<path>.npz`` (arrays) and ``<path>.json`` (names, stuff, per-instance classes for humans).
+
+    ``path`` may be given with or without the ``.npz``/``.json`` suffix. Returns the two paths written. The .npz
+    holds plain arrays only (loads with ``allow_pickle=False``).
+    """
+    votes = np.asarray(votes, dtype=np.int64)
+    if votes.ndim != 2 or votes.shape[1] != len(class_names):
+        raise ValueError(f"votes of shape {votes.shape} do not match {len(class_names)} class names")
+    stuff = sorted(set(int(s) for s in stuff_ids))
+    npz_path, json_path = _pair(path)
+    npz_path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {"votes": votes, "instance_classes": instance_classes(votes),
+              "confidence": instance_class_confidence(votes)}
+    if embeddings is not None:
+        arrays["embeddings"] = np.asarray(embeddings, dtype=np.float32)
+    safe_io.save_npz(npz_path, what="semantic votes", **arrays)
+    meta = {
+        "format": "cues3d-semantic-votes",
+        "version": 1,
+        "num_instances": int(votes.shape[0] - 1),
+        "class_names": list(class_names),
+        "stuff_ids": stuff,
+        "source": source,
+        "instance_classes": {str(u): int(c) for u, c in enumerate(instance_classes(votes)) if u > 0 and c > 0},
+    }
+    safe_io.write_json(json_path, meta, what="semantic votes", indent=1)
+    return npz_path, json_path
+
+
+def load_votes(path: Path) -> SemanticVotes:
+    """Read what :func:`save_votes` wrote (``path`` with or without suffix)."""
+    npz_path, json_path = _pair(path)
+    for p in (npz_path, json_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: semantic votes file is missing (run the semantic voting step first)")
+    meta = json.loads(json_path.read_text())
+    with np.load(npz_path, allow_pickle=False) as data:
+        votes = data["votes"].astype(np.int64)
+        embeddings = data["embeddings"] if "embeddings" in data.files else None
+    if votes.shape[1] != len(meta["class_names"]):
+        raise ValueError(f"{npz_path}: {votes.shape[1]} vote columns but {len(meta['class_names'])} class names")
+    return SemanticVotes(votes=votes, class_names=list(meta["class_names"]), stuff_ids=list(meta["stuff_ids"]),
+                         source=meta.get("source", ""), embeddings=embeddings)

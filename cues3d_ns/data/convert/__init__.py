@@ -1,0 +1,1 @@
+"""Converters from the datasets' raw layouts (ScanNet, Replica, ScanNet++) to a nerfstudio scene folder."""

@@ -1,0 +1,357 @@
+"""Cues3D model: Nerfacto + an instance field rendered with detached volume-rendering weights (paper Sec. 3.1).
+
+The model is phase-agnostic: the pipeline puts the per-ray labels and the current phase into the batch
+(``instance_labels``, ``instance_phase``) from its checkpointed state, and the model picks the phase-1 Hungarian
+loss or the phase-3 cross-entropy from that. Outputs for the viewer / ``ns-render`` are float tensors only
+(nerfstudio's renderers reject integer outputs): ``instance_rgb`` (fixed colour per ID), ``instance_overlay``
+(instance colours over the RGB render), ``instance_accumulation``, ``instance_id`` (the argmax slot as a float, for
+``raw-`` dumps), after semantic voting ``semantic_rgb`` / ``panoptic_rgb`` / ``semantic_id``, and, when asked for,
+the raw ``instance_logits``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Tuple, Type
+from unittest import mock
+
+import torch
+from torch import Tensor
+
+from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.cameras.rays import RayBundle, RaySamples
+from nerfstudio.field_components.field_heads import FieldHeadNames
+from nerfstudio.field_components.spatial_distortions import SceneContraction
+from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
+from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
+
+from cues3d_ns.method.instance_field import InstanceField
+from cues3d_ns.core.losses import hungarian_instance_loss, instance_cross_entropy
+from cues3d_ns.core.palette import instance_palette
+from cues3d_ns.method.semantic_state import SemanticState
+from cues3d_ns.method.viewer_controls import InstanceViewerControls
+
+PHASE_HUNGARIAN = 1
+PHASE_CROSS_ENTROPY = 3
+
+
+class _LazyLPIPS:
+    """LPIPS built on first use, and NaN (with one warning) when its weights can't be had.
+
+    Nerfacto builds torchmetrics' LPIPS in ``populate_modules``, which downloads AlexNet weights: with no network
+    the model could not even be constructed for ns-viewer or ns-render. Only ns-eval / eval images need it.
+    """
+
+    def __init__(self) -> None:
+        self._metric = None
+        self._failed = False
+
+    def __call__(self, a: Tensor, b: Tensor) -> Tensor:
+        if self._metric is None and not self._failed:
+            try:
+                from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+                self._metric = LearnedPerceptualImagePatchSimilarity(normalize=True).to(a.device)
+            except Exception as err:  # noqa: BLE001 - offline machines raise URLError/OSError/RuntimeError
+                self._failed = True
+                warnings.warn(f"LPIPS unavailable ({type(err).__name__}: {err}); reporting NaN for lpips")
+        if self._metric is None:
+            return torch.tensor(float("nan"))
+        return self._metric.to(a.device)(a, b)
+
+
+@dataclass
+class Cues3DModelConfig(NerfactoModelConfig):
+    """Nerfacto plus the Cues3D instance field."""
+
+    _target: Type = field(default_factory=lambda: Cues3DModel)
+    num_instances: int = 200
+    """U, the number of instance slots (slot 0 means 'no instance'; at most U-1 masks per image and instances per scene)."""
+    instance_hidden_layers: int = 4
+    """Hidden layers of the instance MLP (paper: 4)."""
+    instance_layer_width: int = 256
+    """Width of the instance MLP's hidden layers (paper: 256)."""
+    instance_num_levels: int = 16
+    """Levels of the instance field's own hash grid."""
+    instance_base_res: int = 16
+    """Coarsest resolution of the instance hash grid."""
+    instance_max_res: int = 1024
+    """Finest resolution of the instance hash grid."""
+    instance_log2_hashmap_size: int = 19
+    """log2 of the instance hash table size per level."""
+    instance_features_per_level: int = 2
+    """Features per level of the instance hash grid."""
+    instance_samples_per_ray: int = 0
+    """Evaluate the instance field only at the K samples of highest rendering weight per ray (0 = all samples, exact volume rendering)."""
+    hungarian_loss_mult: float = 1.0
+    """Weight of the phase-1 Hungarian instance loss."""
+    unmatched_slot_mult: float = 1.0
+    """Weight of the phase-1 term pushing unmatched slots to zero probability (DM-NeRF)."""
+    cross_entropy_loss_mult: float = 1.0
+    """Weight of the phase-3 instance cross-entropy."""
+    output_instance_logits: bool = False
+    """Also return the raw U-channel logits when rendering whole images (memory-heavy; training always uses them)."""
+    clip_model: str = "ViT-B-16"
+    """open_clip model name for text queries in the viewer (weights from --pipeline.model.clip-checkpoint)."""
+    clip_checkpoint: Optional[Path] = None
+    """Local CLIP weights file for the viewer's text query (never downloaded)."""
+    clip_config_file: Optional[Path] = None
+    """Optional open_clip model-config JSON for a custom CLIP architecture."""
+
+
+class Cues3DModel(NerfactoModel):
+    """Nerfacto with an instance head. See :class:`Cues3DModelConfig`."""
+
+    config: Cues3DModelConfig
+
+    def populate_modules(self) -> None:
+        # Build Nerfacto without its eager, network-fetching LPIPS; ours is built on first use.
+        with mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None):
+            super().populate_modules()
+        self.lpips = _LazyLPIPS()
+
+        scene_contraction = None if self.config.disable_scene_contraction else SceneContraction(order=float("inf"))
+        self.instance_field = InstanceField(
+            num_instances=self.config.num_instances,
+            num_layers=self.config.instance_hidden_layers + 1,
+            layer_width=self.config.instance_layer_width,
+            num_levels=self.config.instance_num_levels,
+            min_res=self.config.instance_base_res,
+            max_res=self.config.instance_max_res,
+            log2_hashmap_size=self.config.instance_log2_hashmap_size,
+            features_per_level=self.config.instance_features_per_level,
+            spatial_distortion=scene_contraction,
+            aabb=self.scene_box.aabb,
+            implementation=self.config.implementation,
+        )
+        # Not a parameter and not persistent: derived from num_instances, so old checkpoints stay loadable.
+        self.register_buffer("instance_colors", torch.from_numpy(instance_palette(self.config.num_instances)), persistent=False)
+        # Filled by multi-view semantic voting after training; empty (no semantic outputs) until then.
+        self.semantics = SemanticState(self.config.num_instances)
+        # Phase 3 trains the instance head on the all-image batch; the pipeline turns this off in phase 1.
+        self.instance_head_on_train_batch = True
+        # Viewer GUI (click-to-select, show-only-selected, text query); holds no parameters.
+        self.viewer_controls = InstanceViewerControls(self, query_fn=self.query_instances)
+
+    def get_param_groups(self) -> Dict[str, List[torch.nn.Parameter]]:
+        groups = super().get_param_groups()
+        groups["instance_field"] = list(self.instance_field.parameters())
+        return groups
+
+    # ------------------------------------------------------------------ rendering
+    def _instance_positions(self, ray_samples: RaySamples) -> Tensor:
+        positions = ray_samples.frustums.get_positions()
+        # Detached: the instance loss must move neither density nor the refined camera poses.
+        return positions.detach()
+
+    def render_instance_logits(self, ray_samples: RaySamples, weights: Tensor) -> Tensor:
+        """Volume-render the instance logits with detached weights: (num_rays, U)."""
+        weights = weights.detach()
+        positions = self._instance_positions(ray_samples)
+        k = self.config.instance_samples_per_ray
+        if 0 < k < weights.shape[-2]:
+            # Samples with negligible weight contribute nothing to the rendered logits; skipping them is exact up to
+            # the weight mass left out, and makes the instance MLP K/num_samples as expensive.
+            top = torch.topk(weights[..., 0], k, dim=-1).indices
+            weights = torch.gather(weights, -2, top[..., None])
+            positions = torch.gather(positions, -2, top[..., None].expand(-1, -1, 3))
+        logits = self.instance_field(positions)
+        return torch.sum(weights * logits, dim=-2)
+
+    def instance_outputs(self, logits: Tensor, accumulation: Tensor, rgb: Tensor) -> Dict[str, Tensor]:
+        """Viewer-friendly float outputs from rendered logits (nerfstudio's viewer and ns-render reject integers)."""
+        probs = torch.softmax(logits, dim=-1)
+        confidence, ids = probs.max(dim=-1)
+        instance_rgb = self.viewer_controls.highlight(self.instance_colors.to(ids.device)[ids], ids)
+        out = {
+            "instance_rgb": instance_rgb,
+            "instance_overlay": 0.5 * rgb + 0.5 * instance_rgb,
+            # Fraction of the ray's opacity assigned to its rendered instance (1 channel → colormapped).
+            "instance_accumulation": (confidence[..., None] * accumulation).clamp(0.0, 1.0),
+            "instance_id": ids[..., None].float(),
+        }
+        if self.semantics.has_classes:
+            sem = self.semantics.outputs(ids, self.instance_colors)
+            sem["panoptic_rgb"] = self.viewer_controls.highlight(sem["panoptic_rgb"], ids)
+            out.update(sem)
+        return out
+
+    def query_instances(self, text: str):
+        """Open-vocabulary instance query for the viewer: [(instance id, score)] best first (needs CLIP weights)."""
+        from cues3d_ns.runs.query import rank_instances_for_model
+
+        return rank_instances_for_model(self, text)
+
+    def get_outputs(self, ray_bundle: RayBundle):
+        # Nerfacto.get_outputs, plus the instance head on the final samples (Nerfacto drops them in eval).
+        if self.training:
+            self.camera_optimizer.apply_to_raybundle(ray_bundle)
+        ray_samples, weights_list, ray_samples_list = self.proposal_sampler(ray_bundle, density_fns=self.density_fns)
+        field_outputs = self.field.forward(ray_samples, compute_normals=self.config.predict_normals)
+        if self.config.use_gradient_scaling:
+            field_outputs = scale_gradients_by_distance_squared(field_outputs, ray_samples)
+
+        weights = ray_samples.get_weights(field_outputs[FieldHeadNames.DENSITY])
+        weights_list.append(weights)
+        ray_samples_list.append(ray_samples)
+
+        rgb = self.renderer_rgb(rgb=field_outputs[FieldHeadNames.RGB], weights=weights)
+        with torch.no_grad():
+            depth = self.renderer_depth(weights=weights, ray_samples=ray_samples)
+        expected_depth = self.renderer_expected_depth(weights=weights, ray_samples=ray_samples)
+        accumulation = self.renderer_accumulation(weights=weights)
+
+        outputs = {"rgb": rgb, "accumulation": accumulation, "depth": depth, "expected_depth": expected_depth}
+
+        if self.config.predict_normals:
+            normals = self.renderer_normals(normals=field_outputs[FieldHeadNames.NORMALS], weights=weights)
+            pred_normals = self.renderer_normals(field_outputs[FieldHeadNames.PRED_NORMALS], weights=weights)
+            outputs["normals"] = self.normals_shader(normals)
+            outputs["pred_normals"] = self.normals_shader(pred_normals)
+        if self.training:
+            outputs["weights_list"] = weights_list
+            outputs["ray_samples_list"] = ray_samples_list
+        if self.training and self.config.predict_normals:
+            from nerfstudio.model_components.losses import orientation_loss, pred_normal_loss
+
+            outputs["rendered_orientation_loss"] = orientation_loss(
+                weights.detach(), field_outputs[FieldHeadNames.NORMALS], ray_bundle.directions
+            )
+            outputs["rendered_pred_normal_loss"] = pred_normal_loss(
+                weights.detach(),
+                field_outputs[FieldHeadNames.NORMALS].detach(),
+                field_outputs[FieldHeadNames.PRED_NORMALS],
+            )
+        for i in range(self.config.num_proposal_iterations):
+            outputs[f"prop_depth_{i}"] = self.renderer_depth(weights=weights_list[i], ray_samples=ray_samples_list[i])
+
+        if self.training:
+            # Phase 1 renders the instance head on its own per-image batch (render_instance_batch), not here.
+            if self.instance_head_on_train_batch:
+                outputs["instance_logits"] = self.render_instance_logits(ray_samples, weights)
+        else:
+            instance_logits = self.render_instance_logits(ray_samples, weights)
+            with torch.no_grad():
+                outputs.update(self.instance_outputs(instance_logits, accumulation, rgb))
+            if self.config.output_instance_logits:
+                outputs["instance_logits"] = instance_logits
+        return outputs
+
+    def render_instance_batch(self, ray_bundle: RayBundle) -> Tensor:
+        """Instance logits of the phase-1 per-image batch: (num_rays, U), gradients to the instance field only.
+
+        The density/proposal part runs under ``no_grad``: the instance loss uses detached weights anyway, so this
+        costs a forward pass of the density networks (no colour MLP, no backward).
+        """
+        sampler = self.proposal_sampler
+        # The proposal sampler keeps a step counter that decides when its networks get gradients; an extra pass
+        # must not reset it (the radiance field's schedule stays what Nerfacto's would be).
+        steps_since_update = sampler._steps_since_update
+        with torch.no_grad():
+            if self.collider is not None:  # what Model.forward does before get_outputs
+                ray_bundle = self.collider(ray_bundle)
+            if self.training:
+                self.camera_optimizer.apply_to_raybundle(ray_bundle)
+            ray_samples, _, _ = sampler(ray_bundle, density_fns=self.density_fns)
+            density, _ = self.field.get_density(ray_samples)
+            weights = ray_samples.get_weights(density)
+        sampler._steps_since_update = steps_since_update
+        return self.render_instance_logits(ray_samples, weights)
+
+    @torch.no_grad()
+    def render_depth_and_instances(self, camera: Cameras, num_rays_per_chunk: Optional[int] = None) -> Dict[str, Tensor]:
+        """Depth (median and expected), accumulation, colour, argmax instance ID with its probability, and the 3D surface point of every pixel of one camera (for phase 2).
+
+        Chunked so that the U-channel logits never exist for a whole image; results are returned on the CPU.
+        The camera should carry the refined pose (see :meth:`refined_train_camera`).
+        """
+        ray_bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
+        height, width = ray_bundle.origins.shape[:2]
+        chunk = num_rays_per_chunk or self.config.eval_num_rays_per_chunk
+        flat = ray_bundle.flatten()
+        depths, expected, ids, points, accs, confs, rgbs = [], [], [], [], [], [], []
+        was_training = self.training
+        self.eval()
+        try:
+            for start in range(0, len(flat), chunk):
+                rays = flat[start : start + chunk].to(self.device)
+                out = self.forward(rays)  # forward() applies the near/far collider
+                depth = out["depth"]
+                depths.append(depth.cpu())
+                expected.append(out["expected_depth"].cpu())
+                accs.append(out["accumulation"].cpu())
+                confs.append((out["instance_accumulation"] / out["accumulation"].clamp(min=1e-6)).clamp(0, 1).cpu())
+                rgbs.append(out["rgb"].cpu())
+                ids.append(out["instance_id"][..., 0].to(torch.int32).cpu())
+                # nerfstudio depth is the distance along the unit ray direction.
+                points.append((rays.origins + rays.directions * depth).cpu())
+        finally:
+            self.train(was_training)
+        return {
+            "depth": torch.cat(depths).view(height, width),
+            "expected_depth": torch.cat(expected).view(height, width),
+            "accumulation": torch.cat(accs).view(height, width),
+            "instance_confidence": torch.cat(confs).view(height, width),
+            "rgb": torch.cat(rgbs).view(height, width, 3),
+            "instance_id": torch.cat(ids).view(height, width),
+            "points": torch.cat(points).view(height, width, 3),
+        }
+
+    def refined_train_camera(self, cameras: Cameras, index: int) -> Cameras:
+        """Training camera ``index`` with the camera optimizer's learned pose correction applied."""
+        camera = cameras[index : index + 1]
+        camera.metadata = {"cam_idx": index}
+        c2w = self.camera_optimizer.apply_to_camera(camera.to(self.device))
+        return Cameras(
+            camera_to_worlds=c2w.detach().to(camera.device),
+            fx=camera.fx,
+            fy=camera.fy,
+            cx=camera.cx,
+            cy=camera.cy,
+            width=camera.width,
+            height=camera.height,
+            distortion_params=camera.distortion_params,
+            camera_type=camera.camera_type,
+        )
+
+    # ------------------------------------------------------------------ losses
+    def get_metrics_dict(self, outputs, batch):
+        metrics = super().get_metrics_dict(outputs, batch)
+        labels = batch.get("instance_labels")
+        if self.training and labels is not None and "instance_logits" in outputs:
+            labels = labels.to(self.device)
+            logits = outputs["instance_logits"]
+            if batch.get("instance_phase", PHASE_HUNGARIAN) == PHASE_HUNGARIAN:
+                terms = hungarian_instance_loss(logits, labels, unmatched_weight=self.config.unmatched_slot_mult)
+                metrics["instance_hungarian"] = terms["loss"]
+                metrics["instance_matched_ce"] = terms["matched_ce"].detach()
+                metrics["instance_matched_siou"] = terms["matched_siou"].detach()
+                metrics["instance_unmatched"] = terms["unmatched"].detach()
+                metrics["instance_num_masks"] = terms["num_masks"]
+            else:
+                metrics["instance_ce"] = instance_cross_entropy(logits, labels)
+                with torch.no_grad():
+                    keep = labels > 0
+                    acc = (logits.argmax(-1)[keep] == labels[keep]).float().mean() if keep.any() else torch.tensor(0.0)
+                    metrics["instance_ray_accuracy"] = acc
+        return metrics
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None):
+        loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
+        if self.training and metrics_dict is not None:
+            if "instance_hungarian" in metrics_dict:
+                loss_dict["instance_hungarian_loss"] = self.config.hungarian_loss_mult * metrics_dict["instance_hungarian"]
+            if "instance_ce" in metrics_dict:
+                loss_dict["instance_ce_loss"] = self.config.cross_entropy_loss_mult * metrics_dict["instance_ce"]
+        return loss_dict
+
+    def get_image_metrics_and_images(
+        self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
+    ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
+        metrics, images = super().get_image_metrics_and_images(outputs, batch)
+        if "instance_rgb" in outputs:
+            images["instance"] = torch.cat([batch["image"][..., :3].to(outputs["instance_rgb"].device), outputs["instance_rgb"]], dim=1)
+        return metrics, images
+

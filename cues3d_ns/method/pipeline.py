@@ -1,0 +1,354 @@
+"""Cues3D pipeline: owns the checkpointed label maps and runs the phase switch (paper Sec. 3.3-3.4).
+
+Phase 1 (steps < ``phase_switch_step``): the radiance field trains on rays from all images; the Hungarian loss on a
+second batch of labelled rays from one image, against that image's own mask IDs.
+Phase 2 (a training callback at ``phase_switch_step``): render depth + instance IDs of every training view, build
+the 3D masks, disambiguate them into global instances, rewrite the label maps (M̃).
+Phase 3 (the rest): cross-entropy on rays from all images against M̃.
+
+The phase is part of the checkpoint (``LabelStore.phase``), so a run resumed after the switch continues phase 3
+with the corrected maps and never re-runs phase 2.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Tuple, Type
+
+import cv2
+import numpy as np
+import torch
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from torch.cuda.amp.grad_scaler import GradScaler
+
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils import writer
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from cues3d_ns.method.datamanager import INSTANCE_INDICES, INSTANCE_RAY_BUNDLE, Cues3DDataManager, Cues3DDataManagerConfig
+from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups
+from cues3d_ns.data import input_checks
+from cues3d_ns.io import safe_io
+from cues3d_ns.method.state import LabelStore
+from cues3d_ns.method.rng_state import RngState
+from cues3d_ns.core.grouping_metrics import grouping_scores
+from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
+from cues3d_ns.core.mask_extraction import (MaskSet, corrected_maps, drop_small_pieces, erode_masks, majority_rendered_ids,
+                                       mask_gt_objects, resize_labels, usable_depth)
+from cues3d_ns.core.palette import colorize_ids
+from cues3d_ns.method.model import PHASE_CROSS_ENTROPY, PHASE_HUNGARIAN, Cues3DModel, Cues3DModelConfig
+
+PHASE2_VIEWS_FILE = "phase2_views.png"
+"""Run-folder image of a few training views: rendered RGB | rendered IDs M̂ | corrected IDs M̃."""
+
+
+@dataclass
+class Cues3DPipelineConfig(VanillaPipelineConfig):
+    """Cues3D pipeline: the three training phases."""
+
+    _target: Type = field(default_factory=lambda: Cues3DPipeline)
+    datamanager: Cues3DDataManagerConfig = field(default_factory=Cues3DDataManagerConfig)
+    """Datamanager (images + instance masks)."""
+    model: Cues3DModelConfig = field(default_factory=Cues3DModelConfig)
+    """Model (Nerfacto + instance field)."""
+    phase_switch_step: int = 20000
+    """Step at which phase 2 runs and the loss switches from Hungarian matching to cross-entropy (paper: 20k of 30k)."""
+    skip_disambiguation: bool = False
+    """Ablation 'w/o instance disambiguation': phase 3 trains on the rendered-ID maps M̂ without split/merge."""
+    threshold_units: Literal["model", "metres"] = "model"
+    """Units of voxel-size and match-distance: 'model' = nerfstudio's auto-scaled scene units (what the paper and the authors' code use), 'metres' = metres of the captured scene."""
+    voxel_size: float = 0.05
+    """Voxel size of the 3D masks, in threshold-units (paper: 0.05)."""
+    match_distance: float = 0.075
+    """tau_d: nearest-neighbour match distance between 3D masks, in threshold-units (paper: 0.075)."""
+    min_matches: int = 50
+    """tau_n: matched-point count that joins two masks regardless of relative overlap (paper: 50)."""
+    rejoin_within_groups: bool = True
+    """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the same rule until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
+    min_views_per_instance: int = 2
+    """An instance seen in fewer distinct training views (masks without a usable 3D point: none) joins its rendered group's best-supported instance, as the rendered ID says (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
+    metres_per_unit: float = 1.0
+    """Metres per unit of the input poses, for threshold-units metres (1 for ScanNet/ScanNet++/Replica; COLMAP's scale is arbitrary)."""
+    min_accumulation: float = 0.5
+    """Pixels whose rendered opacity is below this have no reliable depth and are left out of the 3D masks."""
+    max_depth_gap: float = 0.0
+    """Also leave out pixels whose median and expected rendered depth differ by more than this, in threshold-units (0 = off)."""
+    mask_erosion: int = 0
+    """Shrink each 2D mask by this many pixels before back-projection (boundary pixels often carry the depth behind)."""
+    min_piece_fraction: float = 50 / (640 * 480)
+    """Drop connected pieces of a 2D mask smaller than this fraction of the image before back-projection (authors: 50 px at 640x480)."""
+    phase2_downscale: int = 1
+    """Render phase 2 at 1/N of the training resolution (N x N fewer rays; the 3D masks are voxelized at voxel-size anyway)."""
+    deterministic: Literal["auto", "on", "off"] = "auto"
+    """torch's deterministic algorithms: 'auto' = on for CPU runs (same seed, bit-identical run; without it the hash grids' multi-threaded backward sums in varying order), off on CUDA (tinycudann's hash-grid backward uses atomics either way)."""
+    save_corrected_maps: bool = True
+    """Write the corrected maps M̃ as 16-bit PNGs into the run directory (for inspection)."""
+    gt_instance_dir: Optional[Path] = None
+    """GT instance maps <image stem>.png; when set (default: <scene>/gt/instance if it exists) phase 2 logs ARI/NMI of its mask grouping."""
+
+
+class Cues3DPipeline(VanillaPipeline):
+    """VanillaPipeline + label maps + the phase-2 callback."""
+
+    config: Cues3DPipelineConfig
+    datamanager: Cues3DDataManager
+    _model: Cues3DModel
+
+    def __init__(self, config: Cues3DPipelineConfig, device: str,
+                 test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0,
+                 grad_scaler: Optional[GradScaler] = None) -> None:
+        if test_mode != "inference":  # raw cameras first: nerfstudio's pose centring spreads one NaN to all
+            input_checks.check_before_parsing(config.datamanager)
+        if config.deterministic == "on" or (config.deterministic == "auto" and torch.device(device).type == "cpu"):
+            # Process-wide, like torch's own switch; warn_only: an op without a deterministic kernel warns, not fails.
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        super().__init__(config, device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
+                         grad_scaler=grad_scaler)
+        self.labels = LabelStore()
+        self.mask_stats: Dict[str, int] = {}
+        if test_mode != "inference":
+            # Validate and read every training mask now, before the first step (errors name the file).
+            maps, self.mask_stats = self.datamanager.read_instance_maps(max_ids=self.model.config.num_instances - 1)
+            self.labels.set_maps(maps)
+            # Everything else checkable before the first step (input_checks.py); errors are one line naming the file.
+            for warning in input_checks.check_training_inputs(self, self.mask_stats):
+                CONSOLE.print(f"[bold yellow]Warning:[/bold yellow] {escape(warning)}", soft_wrap=True)
+        self.labels.to(device)
+        self.datamanager.attach_label_store(self.labels)
+        # RNG states into every checkpoint, so a resumed run continues bit for bit (see rng_state.py).
+        self.rng = RngState()
+        self.rng.register("instance_batch", self.datamanager.rng_state, self.datamanager.set_rng_state)
+        sampler = self.model.proposal_sampler
+        self.rng.register("proposal_sampler",
+                          lambda: {"steps_since_update": torch.tensor(sampler._steps_since_update)},
+                          lambda d: setattr(sampler, "_steps_since_update", int(d["steps_since_update"])))
+        self.run_dir: Optional[Path] = None
+
+    @property
+    def phase(self) -> int:
+        return int(self.labels.phase)
+
+    def get_train_loss_dict(self, step: int):
+        """VanillaPipeline's step, plus the phase-1 instance batch: the all-image rays train the radiance field (and,
+        in phase 3, the instance cross-entropy); the per-image rays only the Hungarian instance loss."""
+        ray_bundle, batch = self.datamanager.next_train(step)
+        self.model.instance_head_on_train_batch = self.phase != PHASE_HUNGARIAN
+        model_outputs = self._model(ray_bundle)
+        instance_rays = batch.pop(INSTANCE_RAY_BUNDLE, None)
+        batch.pop(INSTANCE_INDICES, None)
+        if instance_rays is not None:
+            model_outputs["instance_logits"] = self.model.render_instance_batch(instance_rays)
+        metrics_dict = self.model.get_metrics_dict(model_outputs, batch)
+        loss_dict = self.model.get_loss_dict(model_outputs, batch, metrics_dict)
+        return model_outputs, loss_dict, metrics_dict
+
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        callbacks = super().get_training_callbacks(training_callback_attributes)
+        trainer = training_callback_attributes.trainer
+        if trainer is not None:
+            self.run_dir = Path(trainer.base_dir)
+
+        def switch_phase(step: int) -> None:
+            if self.phase == PHASE_HUNGARIAN and step >= self.config.phase_switch_step:
+                self.run_phase2(step=step)
+
+        callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                                          update_every_num_iters=1, func=switch_phase))
+        return callbacks
+
+    # ------------------------------------------------------------------ phase 2
+    def scene_scale(self) -> float:
+        """Model units per metre: nerfstudio rescales the poses by ``dataparser_scale``."""
+        scale = float(self.datamanager.train_dataparser_outputs.dataparser_scale)
+        return scale / self.config.metres_per_unit
+
+    def threshold_scale(self) -> float:
+        """Model units per threshold unit (``threshold_units``): 1 for 'model', the scene scale for 'metres'."""
+        return 1.0 if self.config.threshold_units == "model" else self.scene_scale()
+
+    PREVIEW_VIEWS = 4
+    """Training views shown as rendered RGB | M̂ | M̃ in the logs and phase2_views.png."""
+
+    def extract_masks(self, mask_maps: List[np.ndarray]) -> Tuple[MaskSet, Dict[int, Dict[str, np.ndarray]]]:
+        """Render depth + instance IDs of every training view and back-project every 2D mask (paper Sec. 3.3.1).
+
+        Also returns, for a few evenly spaced views, the rendered RGB and M̂ (each mask filled with its majority
+        rendered ID) for the phase-2 preview images.
+        """
+        cameras = self.datamanager.train_dataset.cameras
+        preview = set(np.linspace(0, len(cameras) - 1, min(self.PREVIEW_VIEWS, len(cameras))).round().astype(int).tolist())
+        previews: Dict[int, Dict[str, np.ndarray]] = {}
+        scale = self.threshold_scale()
+        voxel = self.config.voxel_size * scale
+        masks = MaskSet()
+        columns = (TextColumn("[progress.description]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), TimeRemainingColumn())
+        with Progress(*columns, console=CONSOLE, transient=True) as progress:
+            task = progress.add_task("Phase 2: rendering 3D masks", total=len(cameras))
+            for i in range(len(cameras)):
+                camera = self.model.refined_train_camera(cameras, i)
+                if self.config.phase2_downscale > 1:
+                    camera.rescale_output_resolution(1.0 / self.config.phase2_downscale)
+                rendered = {k: v.numpy() for k, v in self.model.render_depth_and_instances(camera).items()}
+                height, width = rendered["depth"].shape
+                mask_map = mask_maps[i]
+                # Which pixels become points: pieces and boundaries filtered at the input resolution, then the depth.
+                points_from = drop_small_pieces(mask_map, round(self.config.min_piece_fraction * mask_map.size))
+                points_from = erode_masks(points_from, self.config.mask_erosion)
+                valid = resize_labels(points_from, height, width) > 0
+                valid &= usable_depth(rendered["accumulation"], rendered["depth"], rendered["expected_depth"],
+                                      self.config.min_accumulation, self.config.max_depth_gap * scale)
+                small_map = resize_labels(mask_map, height, width)
+                masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel)
+                if i in preview:
+                    lut = majority_rendered_ids(small_map, rendered["instance_id"])
+                    lut = np.pad(lut, (0, max(0, int(mask_map.max(initial=0)) + 1 - len(lut))))
+                    previews[i] = {"rgb": rendered["rgb"], "rendered_ids": lut[mask_map.astype(np.int64)]}
+                progress.advance(task)
+        return masks, previews
+
+    def write_previews(self, previews: Dict[int, Dict[str, np.ndarray]], new_maps: List[np.ndarray], step: int,
+                       out: Optional[Path]) -> None:
+        """Rendered RGB | M̂ | M̃ per preview view, to the run's writer (tensorboard/wandb) and ``phase2_views.png``."""
+        rows = []
+        for i, view in sorted(previews.items()):
+            height, width = new_maps[i].shape
+            rgb = cv2.resize((np.clip(view["rgb"], 0, 1) * 255).astype(np.uint8), (width, height),
+                             interpolation=cv2.INTER_LINEAR)
+            row = np.concatenate([rgb, colorize_ids(view["rendered_ids"], self.model.config.num_instances),
+                                  colorize_ids(new_maps[i], self.model.config.num_instances)], axis=1)
+            writer.put_image(name=f"Phase2/view_{i:04d} rgb | rendered IDs | corrected", step=step,
+                             image=torch.from_numpy(row.astype(np.float32) / 255.0))
+            rows.append(row)
+        if out is not None and rows:
+            width = max(r.shape[1] for r in rows)
+            grid = np.concatenate([np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
+            safe_io.write_image(Path(out) / PHASE2_VIEWS_FILE, cv2.cvtColor(grid, cv2.COLOR_RGB2BGR),
+                                what="phase-2 preview")
+
+    def disambiguate_masks(self, masks: MaskSet) -> np.ndarray:
+        """Global instance ID per mask (or the rendered group ID itself for the ablation)."""
+        if self.config.skip_disambiguation:
+            return np.asarray(masks.group_ids, dtype=np.int64)
+        scale = self.threshold_scale()
+        groups = np.asarray(masks.group_ids, dtype=np.int64)
+        thresholds = dict(voxel_size=self.config.voxel_size * scale, match_distance=self.config.match_distance * scale,
+                          min_matches=self.config.min_matches)
+        ids = disambiguate(masks.points, groups, **thresholds)
+        if self.config.rejoin_within_groups:
+            ids = rejoin_within_groups(masks.points, groups, ids, **thresholds)
+        return absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
+                                  min_views=self.config.min_views_per_instance)
+
+    @torch.no_grad()
+    def run_phase2(self, step: int = 0, output_dir: Optional[Path] = None, apply: bool = True,
+                   mask_maps: Optional[List[np.ndarray]] = None) -> Dict[str, float]:
+        """Phase 2: 3D mask extraction + disambiguation + ID correction; switches to phase 3 when ``apply``.
+
+        ``mask_maps`` are the per-image 2D masks M_n (default: the store's maps, which are M_n during phase 1).
+        """
+        CONSOLE.rule(f"Cues3D phase 2 at step {step}")
+        old_maps = mask_maps if mask_maps is not None else self.labels.all_maps()
+        t0 = time.perf_counter()
+        masks, previews = self.extract_masks(old_maps)
+        t1 = time.perf_counter()
+        new_ids = self.disambiguate_masks(masks)
+        t2 = time.perf_counter()
+        new_maps, cstats = corrected_maps(old_maps, masks, new_ids, max_instances=self.model.config.num_instances - 1)
+        stats = {
+            "step": step,
+            "masks": len(masks),
+            "groups": int(len(set(masks.group_ids))),
+            "instances": cstats["instances"],
+            "instances_before_cap": cstats["instances_before_cap"],
+            "instances_dropped": cstats["instances_dropped"],
+            "skip_disambiguation": bool(self.config.skip_disambiguation),
+            "extraction_seconds": round(t1 - t0, 2),
+            "disambiguation_seconds": round(t2 - t1, 2),
+        }
+        grouping = self.score_grouping(masks, old_maps, new_ids)
+        if grouping is not None:
+            stats["grouping"] = grouping
+            CONSOLE.print(
+                "Phase 2 grouping vs GT objects: ARI {:.3f} → {:.3f}, NMI {:.3f} → {:.3f} (before → after)".format(
+                    grouping["before"]["ari"], grouping["after"]["ari"], grouping["before"]["nmi"], grouping["after"]["nmi"]
+                )
+            )
+        if apply:
+            self.labels.set_maps(new_maps)
+            self.labels.phase.fill_(PHASE_CROSS_ENTROPY)
+            self.labels.num_instances.fill_(cstats["instances"])
+        CONSOLE.print(
+            f"Phase 2: {stats['masks']} masks in {stats['groups']} rendered groups → {stats['instances']} instances "
+            f"(extraction {stats['extraction_seconds']} s, disambiguation {stats['disambiguation_seconds']} s)"
+        )
+        for key in ("masks", "groups", "instances", "instances_before_cap", "extraction_seconds",
+                    "disambiguation_seconds"):
+            writer.put_scalar(name=f"Phase2/{key}", scalar=stats[key], step=step)
+        if grouping is not None:
+            for when in ("before", "after"):
+                for metric in ("ari", "nmi"):
+                    writer.put_scalar(name=f"Phase2/grouping_{metric}_{when}", scalar=grouping[when][metric], step=step)
+        # What phase 2 could not keep goes to the console and the logs too, not only into the JSON.
+        stats.update(input_checks.phase2_losses(old_maps, masks.frame, cstats, self.mask_stats))
+        lost = input_checks.describe_phase2_losses(stats, self.model.config.num_instances - 1)
+        if lost:
+            CONSOLE.print(f"[bold yellow]{escape(lost)}", soft_wrap=True)
+        for key in input_checks.PHASE2_LOSS_KEYS:
+            writer.put_scalar(name=f"Phase2/{key}", scalar=stats[key], step=step)
+        out = output_dir or self.run_dir
+        if out is not None:
+            out = Path(out)
+            out.mkdir(parents=True, exist_ok=True)
+            safe_io.write_json(out / "phase2_summary.json", stats)
+            safe_io.save_npz(out / "phase2_masks.npz", frame=np.asarray(masks.frame), mask_id=np.asarray(masks.mask_id),
+                                group_id=np.asarray(masks.group_ids), new_id=np.asarray(new_ids), area=np.asarray(masks.area))
+            if self.config.save_corrected_maps:
+                self.write_label_pngs(new_maps, out / "corrected_instances")
+        self.write_previews(previews, new_maps, step, out)
+        return stats
+
+    def score_grouping(self, masks: MaskSet, mask_maps: List[np.ndarray], new_ids: np.ndarray) -> Optional[Dict]:
+        """ARI/NMI of the masks' grouping against GT objects, before (rendered IDs, M̂) and after disambiguation."""
+        gt_dir = self.config.gt_instance_dir
+        if gt_dir is None:
+            candidate = data_root(Path(self.datamanager.config.dataparser.data)) / "gt" / "instance"
+            gt_dir = candidate if candidate.is_dir() else None
+        if gt_dir is None or len(masks) == 0:
+            return None
+        stems = [Path(p).stem for p in self.datamanager.train_dataparser_outputs.image_filenames]
+        paths = [Path(gt_dir) / f"{stem}.png" for stem in stems]
+        if not all(p.is_file() for p in paths):
+            CONSOLE.print(f"[yellow]No complete GT instance maps in {gt_dir}; skipping the grouping scores.")
+            return None
+        gt_maps = [fit_to_camera(read_label_map(p, "GT instance map"), *m.shape, p, "GT instance map")
+                   for p, m in zip(paths, mask_maps)]
+        truth = mask_gt_objects(masks, mask_maps, gt_maps)
+        return {
+            "gt_dir": str(gt_dir),
+            "before": grouping_scores(np.asarray(masks.group_ids), truth),
+            "after": grouping_scores(np.asarray(new_ids), truth),
+        }
+
+    def after_training(self, run_dir: Path) -> None:
+        """Multi-view semantic voting when the scene has 2D semantic maps (the trainer saves the checkpoint after)."""
+        from cues3d_ns.runs.session import save_vote_result, vote_semantics
+
+        if self.phase != PHASE_CROSS_ENTROPY:
+            return
+        result = vote_semantics(self)
+        if result is None:
+            CONSOLE.print("No semantics/ + classes.txt in the scene: skipping semantic voting.")
+            return
+        save_vote_result(Path(run_dir), result)
+        labelled = int((result["instance_class"][1:] > 0).sum())
+        CONSOLE.print(f"Semantic voting: {labelled} instances labelled with {len(result['class_names']) - 1} classes")
+
+    def write_label_pngs(self, maps: List[np.ndarray], folder: Path) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, m in zip(self.datamanager.train_dataparser_outputs.image_filenames, maps):
+            safe_io.write_image(folder / f"{Path(name).stem}.png", m.astype(np.uint16), what="corrected instance map")
