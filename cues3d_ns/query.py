@@ -1,0 +1,7 @@
+"""Old path of ``cues3d_ns.runs.query`` (saved runs' config.yml and old imports name it): the same module object."""
+
+import sys
+
+from cues3d_ns.runs import query as _module
+
+sys.modules[__name__] = _module
