@@ -256,7 +256,7 @@ def test_documented_commands_parse():
 
     from cues3d_ns.cli import Commands
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     readme = (repo / "README.md").read_text()
     section = readme.split("\n## Many scenes\n", 1)[1].split("\n## ", 1)[0]
     commands = []

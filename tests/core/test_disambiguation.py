@@ -282,7 +282,7 @@ def test_matches_the_straightforward_reference():
     import importlib.util
     import pathlib
 
-    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "disambiguation.py"
+    path = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "disambiguation.py"
     spec = importlib.util.spec_from_file_location("_bench_disambiguation", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)

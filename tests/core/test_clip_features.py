@@ -174,7 +174,7 @@ def test_extras_pins_are_the_pyproject_extras():
 
     from cues3d_ns.core.extras import EXTRAS
 
-    extras = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    extras = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     for name, (_, requirement) in EXTRAS.items():
         assert extras[name] == [requirement], name
     assert "cues3d-ns[clip,sam]" in extras["test"]  # the test suite runs the CLIP and SAM tests

@@ -106,7 +106,7 @@ def test_presets_match_configs_readme():
     pd, td = paper.pipeline.datamanager, tiny.pipeline.datamanager
     assert (pd.instance_rays_per_batch, td.instance_rays_per_batch) == (4096, 512)
     assert (paper.pipeline.threshold_units, tiny.pipeline.threshold_units) == ("model", "model")
-    text = (Path(__file__).parents[1] / "configs" / "README.md").read_text()
+    text = (Path(__file__).parents[2] / "configs" / "README.md").read_text()
     assert "| phase-1 instance rays per step (one image) | 4,096 | 512 |" in text
     assert "| iterations / phase switch | 30,000 / 20,000 | 1,500 / 1,000" in text
 

@@ -253,7 +253,7 @@ def test_disambiguate_cli_on_a_copied_run_reads_the_copy(trained, tmp_path):
 def test_depth_error_benchmark_prints_its_table(trained):
     """The README's `python benchmarks/depth_error.py --load-config RUN/config.yml` on the tiny run."""
     run_dir, _ = trained
-    script = Path(__file__).parents[1] / "benchmarks" / "depth_error.py"
+    script = Path(__file__).parents[2] / "benchmarks" / "depth_error.py"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--views", "0", "3"])
     rows = [line for line in proc.stdout.splitlines() if re.match(r"\s*frame_\d+ \|", line)]
     assert len(rows) == 2
@@ -267,7 +267,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     one row per variant and depth source, the paper row without the passes, and nothing written into the run."""
     run_dir, _ = trained
     before = sorted(p.name for p in run_dir.iterdir())
-    script = Path(__file__).parents[1] / "benchmarks" / "phase2_variants.py"
+    script = Path(__file__).parents[2] / "benchmarks" / "phase2_variants.py"
     out = tmp_path / "variants.json"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--output", out])
     rows = json.loads(out.read_text())

@@ -382,7 +382,7 @@ def _documented_commands():
     "Datasets" section (backslash continuations joined, comments dropped)."""
     import shlex
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     readme = (repo / "README.md").read_text()
     section = readme.split("\n## Datasets\n", 1)[1].split("\n## ", 1)[0]
     commands = []
