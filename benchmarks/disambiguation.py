@@ -48,7 +48,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups  # noqa: E402
 from cues3d_ns.core.grouping_metrics import grouping_scores  # noqa: E402
 
-
 # ---------------------------------------------------------------------------------------------
 # Reference implementation (loop-and-dict, as the pseudo-code reads)
 # ---------------------------------------------------------------------------------------------

@@ -14,7 +14,6 @@ import argparse
 import statistics
 import tempfile
 import time
-from dataclasses import asdict
 from pathlib import Path
 from unittest import mock
 

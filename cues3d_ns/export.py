@@ -1,7 +1,4 @@
-"""Old path of ``cues3d_ns.io.export`` (saved runs' config.yml and old imports name it): the same module object."""
+"""Old path (old imports name it); the module was split: writers in cues3d_ns.io.export, PLY in cues3d_ns.io.ply."""
 
-import sys
-
-from cues3d_ns.io import export as _module
-
-sys.modules[__name__] = _module
+from cues3d_ns.io.export import *  # noqa: F401,F403
+from cues3d_ns.io.ply import *  # noqa: F401,F403

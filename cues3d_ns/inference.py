@@ -1,7 +1,6 @@
-"""Old path of ``cues3d_ns.runs.session`` (saved runs' config.yml and old imports name it): the same module object."""
+"""Old path (old imports name it); the module was split: session, rendering and voting in cues3d_ns.runs, pure geometry in cues3d_ns.core.geometry."""
 
-import sys
-
-from cues3d_ns.runs import session as _module
-
-sys.modules[__name__] = _module
+from cues3d_ns.core.geometry import *  # noqa: F401,F403
+from cues3d_ns.runs.render import *  # noqa: F401,F403
+from cues3d_ns.runs.session import *  # noqa: F401,F403
+from cues3d_ns.runs.voting import *  # noqa: F401,F403

@@ -1,7 +1,4 @@
-"""Old path of ``cues3d_ns.runs.query`` (saved runs' config.yml and old imports name it): the same module object."""
+"""Old path (old imports name it); the module was split: cues3d_ns.runs.query, rank_with_embeddings in cues3d_ns.core.clip_features."""
 
-import sys
-
-from cues3d_ns.runs import query as _module
-
-sys.modules[__name__] = _module
+from cues3d_ns.core.clip_features import *  # noqa: F401,F403
+from cues3d_ns.runs.query import *  # noqa: F401,F403

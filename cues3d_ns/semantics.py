@@ -1,7 +1,4 @@
-"""Old path of ``cues3d_ns.core.semantics`` (saved runs' config.yml and old imports name it): the same module object."""
+"""Old path (old imports name it); the module was split: voting in cues3d_ns.core.semantics, the votes files in cues3d_ns.io.votes."""
 
-import sys
-
-from cues3d_ns.core import semantics as _module
-
-sys.modules[__name__] = _module
+from cues3d_ns.core.semantics import *  # noqa: F401,F403
+from cues3d_ns.io.votes import *  # noqa: F401,F403

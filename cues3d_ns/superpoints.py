@@ -1,7 +1,4 @@
-"""Old path of ``cues3d_ns.core.superpoints`` (saved runs' config.yml and old imports name it): the same module object."""
+"""Old path (old imports name it); the module was split: segmentation in cues3d_ns.core.superpoints, files in cues3d_ns.io.superpoints."""
 
-import sys
-
-from cues3d_ns.core import superpoints as _module
-
-sys.modules[__name__] = _module
+from cues3d_ns.core.superpoints import *  # noqa: F401,F403
+from cues3d_ns.io.superpoints import *  # noqa: F401,F403

@@ -1,6 +1,6 @@
 """Re-write a ``cues3d synth`` scene in the raw on-disk formats of real datasets and 2D segmenters.
 
-Used by ``tests/test_real_formats_e2e.py``. The synthetic room is geometrically exact (known poses, intrinsics,
+Used by ``tests/e2e/test_real_formats_e2e.py``. The synthetic room is geometrically exact (known poses, intrinsics,
 GT instance/semantic maps, GT surface points), so a fixture written from it is a small *real* scene in each
 format: the converters must get the same cameras and labels back, and training on the converted scene sees
 consistent geometry.
@@ -49,7 +49,7 @@ import numpy as np
 
 CV_GL = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV <-> OpenGL camera axes (its own inverse)
 
-# Training on CPU through the phase switch, as tests/test_integration.py does: phase 1 for steps 0-4, phase 2
+# Training on CPU through the phase switch, as tests/e2e/test_integration.py does: phase 1 for steps 0-4, phase 2
 # before step 5, phase 3 for steps 5-7; tiny ray batches.
 TRAIN_ARGS = [
     "--machine.device-type", "cpu", "--vis", "tensorboard", "--max-num-iterations", "8",
@@ -59,7 +59,7 @@ TRAIN_ARGS = [
     # After 5 steps almost nothing is opaque yet; keep every pixel so phase 2 has masks to group.
     "--pipeline.min-accumulation", "0.0",
 ]
-# An 8-step model has no reliable surface yet: score every rendered pixel (as tests/test_integration.py does).
+# An 8-step model has no reliable surface yet: score every rendered pixel (as tests/e2e/test_integration.py does).
 LOOSE_EVAL_ARGS = ["--min-accumulation", "0.0", "--depth-tolerance", "1000"]
 
 
@@ -110,7 +110,7 @@ class Synth:
 
 
 def load_synth(root: Path, point_step: int = 4) -> Synth:
-    from cues3d_ns.io.export import read_ply
+    from cues3d_ns.io.ply import read_ply
 
     root = Path(root)
     meta = json.loads((root / "transforms.json").read_text())

@@ -1,6 +1,6 @@
 """Drive nerfstudio's viser viewer in a headless Chromium through the DevTools protocol (no extra packages).
 
-Used by the ns-viewer tests in ``tests/test_integration.py``; also runnable by hand against any running viewer, e.g. to take the
+Used by the ns-viewer tests in ``tests/e2e/test_integration.py``; also runnable by hand against any running viewer, e.g. to take the
 README's screenshot::
 
     ns-viewer --load-config RUN/config.yml --viewer.websocket-port 7007 &

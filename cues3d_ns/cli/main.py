@@ -22,20 +22,22 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Literal, Optional, Tuple, Union
+from typing import List, Literal, Optional, Union
 
 import tyro
 from typing_extensions import Annotated
 
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from cues3d_ns.io import safe_io
-from cues3d_ns.data.convert.common import ConvertReplica, ConvertScanNet, ConvertScanNetpp
-from cues3d_ns.runs.batch import Batch
-from cues3d_ns.runs.eval_summary import EvalSummary
-from cues3d_ns.data.masks import MasksImport, MasksSam
+from cues3d_ns.cli.batch import Batch
+from cues3d_ns.cli.convert import ConvertReplica, ConvertScanNet, ConvertScanNetpp
+from cues3d_ns.cli.eval_summary import EvalSummary
+from cues3d_ns.cli.masks import MasksImport, MasksSam
+from cues3d_ns.io import layout, safe_io
+from cues3d_ns.runs.evaluate import EvalSettings, evaluate_run
+from cues3d_ns.runs.export import ExportSettings, export_points
 
 
 @dataclass
@@ -124,20 +126,19 @@ class Demo:
                   "train_seconds": round(t_train, 1), "iterations": config.max_num_iterations,
                   "seconds_per_iteration": round(t_train / config.max_num_iterations, 3)}
         # Export the labelled point cloud and evaluate (each training view is rendered once for both).
-        from cues3d_ns.runs.evaluate import evaluate_run
-        from cues3d_ns.runs.session import enable_render_cache, load_pipeline
+        from cues3d_ns.runs.session import RunSession
 
         t2 = time.perf_counter()
-        _, pipeline, _ = load_pipeline(run_dir / "config.yml", test_mode="test")
-        enable_render_cache(pipeline)
-        export_points(Export(load_config=run_dir / "config.yml", output=run_dir / "labelled_points.ply"), pipeline)
-        results = evaluate_run(Eval(load_config=run_dir / "config.yml", gt=scene / "gt"), pipeline)
-        report.update({"export": str(run_dir / "labelled_points.ply"), "eval_seconds": round(time.perf_counter() - t2, 1),
+        session = RunSession(run_dir / "config.yml", test_mode="test", cache_renders=True)
+        export_points(ExportSettings(load_config=run_dir / "config.yml", output=run_dir / layout.LABELLED_POINTS_FILE),
+                      session)
+        results = evaluate_run(EvalSettings(load_config=run_dir / "config.yml", gt=scene / layout.GT_DIR), session)
+        report.update({"export": str(run_dir / layout.LABELLED_POINTS_FILE), "eval_seconds": round(time.perf_counter() - t2, 1),
                        "eval": {k: results.get(k) for k in ("2d", "2d_input_semantics", "3d", "grouping")}})
-        summary = run_dir / "phase2_summary.json"
+        summary = run_dir / layout.PHASE2_SUMMARY_FILE
         if summary.exists():
             report["phase2"] = json.loads(summary.read_text())
-        safe_io.write_json(run_dir / "demo_report.json", report)
+        safe_io.write_json(run_dir / layout.DEMO_REPORT_FILE, report)
         CONSOLE.rule("Cues3D demo")
         CONSOLE.print_json(json.dumps(report))
 
@@ -185,7 +186,7 @@ class Disambiguate:
                 setattr(pipeline.config, f.name, getattr(self, f.name))
         # Phase 2 groups the user's original per-image masks, even when the checkpoint already holds M̃.
         maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
-        out = self.output or self.load_config.parent / "disambiguate"
+        out = self.output or self.load_config.parent / layout.DISAMBIGUATE_DIR
         stats = pipeline.run_phase2(step=step, output_dir=out, apply=False, mask_maps=maps)
         CONSOLE.print(f"Wrote {out}")
         CONSOLE.print_json(json.dumps(stats))
@@ -213,24 +214,24 @@ class Vote:
     """Masks whose best class probability (softmax over the class prompts) is below this cast no vote (paper: 0.7)."""
 
     def main(self) -> None:
-        from cues3d_ns.runs.session import load_pipeline, run_dir_of, save_vote_result, update_checkpoint, vote_semantics
+        from cues3d_ns.runs.session import RunSession
+        from cues3d_ns.runs.voting import save_vote_result, vote_semantics, vote_with_clip
 
-        config, pipeline, step = load_pipeline(self.load_config, test_mode="inference")
+        session = RunSession(self.load_config, test_mode="inference")
+        pipeline = session.pipeline
         if self.clip_checkpoint is not None:
-            from cues3d_ns.runs.session import vote_with_clip
-
-            result = vote_with_clip(pipeline, self.clip_model, self.clip_checkpoint, self.classes, self.stuff,
-                                    self.clip_threshold, self.clip_config_file)
+            clip = session.load_clip(self.clip_model, self.clip_checkpoint, self.clip_config_file)
+            result = vote_with_clip(pipeline, clip, self.classes, self.stuff, self.clip_threshold)
         else:
             result = vote_semantics(pipeline, self.semantics, self.classes, self.stuff)
         if result is None:
             raise SystemExit("cues3d vote: no semantic maps / classes.txt found (pass --semantics and --classes, "
                              "or --clip-checkpoint)")
-        run_dir = run_dir_of(self.load_config)
+        run_dir = session.run_dir
         save_vote_result(run_dir, result)
         # Put the votes into the loaded checkpoint too (atomically), so ns-viewer / ns-render show semantic_rgb.
-        ckpt = update_checkpoint(config, self.load_config, step, {f"_model.semantics.{k}": v for k, v
-                                                                  in pipeline.model.semantics.state_dict().items()})
+        ckpt = session.update_checkpoint({f"_model.semantics.{k}": v
+                                          for k, v in pipeline.model.semantics.state_dict().items()})
         labelled = int((result["instance_class"][1:] > 0).sum())
         CONSOLE.print(f"Labelled {labelled} instances; wrote {run_dir / 'instance_classes.json'} and updated {ckpt.name}")
 
@@ -257,22 +258,23 @@ class Query:
     def main(self) -> None:
         import re
 
-        import cv2
         import numpy as np
 
-        from cues3d_ns.runs.session import load_pipeline, run_dir_of
-        from cues3d_ns.runs.query import (compute_instance_embeddings, load_clip_cached, rank_with_embeddings,
-                                     store_embeddings_in_checkpoint, training_images)
+        from cues3d_ns.core.clip_features import rank_with_embeddings
+        from cues3d_ns.runs.query import compute_instance_embeddings, store_embeddings_in_checkpoint
+        from cues3d_ns.runs.render import training_images
+        from cues3d_ns.runs.session import RunSession
 
         if self.clip_checkpoint is None:
             raise SystemExit("cues3d query needs CLIP weights from a local file: --clip-checkpoint PATH "
                              "(e.g. open_clip's ViT-B-16 weights); nothing is downloaded")
-        config, pipeline, step = load_pipeline(self.load_config, test_mode="inference")
-        clip = load_clip_cached(self.clip_model, self.clip_checkpoint, str(pipeline.model.device), self.clip_config_file)
+        session = RunSession(self.load_config, test_mode="inference")
+        pipeline = session.pipeline
+        clip = session.load_clip(self.clip_model, self.clip_checkpoint, self.clip_config_file)
         emb = pipeline.model.semantics.instance_embeddings.cpu().numpy()
         if emb.size == 0:
             emb = compute_instance_embeddings(pipeline, clip)
-            store_embeddings_in_checkpoint(config, self.load_config, step, emb)
+            store_embeddings_in_checkpoint(session, emb)
         ranked = rank_with_embeddings(self.text, clip, emb, self.top_k)
         sem = pipeline.model.semantics
         names = sem.class_names
@@ -294,7 +296,7 @@ class Query:
             img[~hit] *= 0.3
             img[hit] = 0.5 * img[hit] + 0.5 * np.array([255, 40, 40])
             tiles.append(img.astype(np.uint8))
-        out = self.output or run_dir_of(self.load_config) / f"query_{re.sub(r'[^a-zA-Z0-9]+', '_', self.text).strip('_')}.png"
+        out = self.output or session.run_dir / f"query_{re.sub(r'[^a-zA-Z0-9]+', '_', self.text).strip('_')}.png"
         safe_io.write_image(out, np.concatenate(tiles, axis=1)[..., ::-1], what="query image")
         CONSOLE.print(f"Wrote {out}")
 
@@ -317,8 +319,9 @@ class RenderLabels:
     def main(self) -> None:
         import numpy as np
 
-        from cues3d_ns.runs.session import load_pipeline, render_frames
         from cues3d_ns.core.palette import colorize_ids
+        from cues3d_ns.runs.render import render_frames
+        from cues3d_ns.runs.session import load_pipeline
 
         if not self.into_scene:
             safe_io.refuse_scene_inputs(self.output, "--into-scene")
@@ -342,34 +345,8 @@ class RenderLabels:
 
 
 @dataclass
-class Export:
+class Export(ExportSettings):
     """Labelled 3D points: the scene's fused surface (default) or a given cloud/mesh (--points), as PLY/NPZ or ScanNet format."""
-
-    load_config: Path
-    """The run's config.yml."""
-    output: Path
-    """OUT.ply or OUT.npz; with --format scannet, a folder for the benchmark layout."""
-    points: Optional[Path] = None
-    """Label these points (e.g. ScanNet *_vh_clean_2.ply) by projecting the training views' rendered labels with a depth test."""
-    superpoints: Optional[Path] = None
-    """With --points: per-vertex superpoints (ScanNet *.segs.json or one id per line); each takes the majority instance of its vertices."""
-    classes: Optional[Path] = None
-    """--format scannet: GT classes.json whose benchmark_id (NYU40 / ScanNet200 ids) is written as label id (default: SCENE/gt/classes.json)."""
-    format: Literal["points", "scannet"] = "points"
-    """points: one PLY/NPZ; scannet: <scene>.txt + pred_mask/ files of the ScanNet instance benchmark."""
-    voxel_size: float = 0.02
-    """Voxel size (metres) of the fused surface points."""
-    depth_tolerance: float = 0.05
-    """Visibility test for --points: a point takes a view's label only within this distance (metres) of its rendered depth."""
-    scene_name: Optional[str] = None
-    """Scene name for the ScanNet layout (default: the scene folder's name)."""
-    min_accumulation: float = 0.5
-    """Pixels with less rendered opacity carry no label (no surface there)."""
-    crop_margin: float = 2.0
-    """Fused points only: keep points within this many metres of the box spanned by the training cameras (drops
-    floaters and far background; a room's surfaces lie within a few metres of the camera path). Negative = keep all."""
-    color_by: Literal["rgb", "instance", "semantic"] = "rgb"
-    """Vertex colours of the PLY: the scene's colour, or a fixed colour per instance / per class (for viewing)."""
 
     into_scene: bool = False
     """Allow --output inside a scene's gt/, instances/, semantics/ or images/ (replaces the files there)."""
@@ -381,51 +358,10 @@ class Export:
 
 
 @dataclass
-class Eval:
+class Eval(EvalSettings):
     """The paper's metrics: 2D PQ^scene/mIoU/mAcc on held-out frames, 3D AP/AP50/AP25 on the GT points, grouping ARI/NMI."""
 
-    gt: Path
-    """GT folder: instance/<stem>.png, semantic/<stem>.png, classes.json (+ points.ply, points_labels.txt for 3D, depth/ for sensor-depth)."""
-    load_config: Optional[Path] = None
-    """The run's config.yml (or give --predictions instead)."""
-    predictions: Optional[Path] = None
-    """Score label maps instead of a run: DIR/instance/<stem>.png [+ DIR/semantic/<stem>.png] of the held-out frames (cues3d render-labels layout); 3D with --protocol sensor-depth."""
-    data: Optional[Path] = None
-    """With --predictions: the scene folder whose transforms.json has the frames' cameras (default: the parent of --gt)."""
-    held_out_only: bool = False
-    """With --predictions: score only the frames a run holds out (nerfstudio's 80/20 equal-interval split), e.g. --predictions SCENE/gt for the protocol's ceiling."""
-    protocol: Tuple[Literal["rendered", "sensor-depth"], ...] = ("rendered",)
-    """3D protocol(s): rendered = training views, rendered depth, 5 cm visibility, no fill; sensor-depth = the authors' (held-out frames, GT/depth, nearest vertex within 5 cm, 10 cm majority fill). Both may be given."""
-    superpoints: Optional[Path] = None
-    """Per-vertex superpoints of the evaluated points (ScanNet *_vh_clean_2.0.010000.segs.json, `cues3d superpoints` output, or one id per line): adds a '+superpoints' row per protocol (paper Tab. 4 'Cues3D + Superpoint')."""
-    points: Optional[Path] = None
-    """Point cloud for 3D evaluation (default: GT/points.ply)."""
-    gt_labels: Optional[Path] = None
-    """Per-vertex GT in the ScanNet encoding class*1000+instance (default: GT/points_labels.txt)."""
-    output: Optional[Path] = None
-    """JSON file for the results (default: RUN/eval.json, or DIR/eval.json with --predictions); the frame figure goes beside it."""
-    per_class: bool = False
-    """Also report per-class 3D AP (semantic instance segmentation), per protocol, in the JSON and as a table."""
-    constant_confidence: bool = False
-    """3D AP with confidence 1 for every instance, as the authors' eval/eval.py (AP becomes R*(1+P)/2); default: real scores."""
-    pq_pred_void: Literal["class", "void"] = "class"
-    """PQ^scene: predicted class 0 is a stuff class of its own (class, Panoptic Lifting's scorer) or no prediction (void)."""
-    depth_tolerance: float = 0.05
-    """rendered protocol: visibility test (metres) when projecting labels onto the points."""
-    match_radius: float = 0.05
-    """sensor-depth protocol: a back-projected pixel votes for the nearest vertex within this distance (metres)."""
-    fill_radius: float = 0.1
-    """sensor-depth protocol: unlabelled vertices take the majority label within this distance (metres)."""
-    metres_per_unit: Optional[float] = None
-    """Metres per unit of the poses and points (default: the run's setting; 1 with --predictions)."""
-    min_accumulation: float = 0.5
-    """Pixels with less rendered opacity carry no label (no surface there)."""
-    figure_frames: int = 12
-    """Held-out frames shown in eval_frames.png (GT | rgb | instances | panoptic per row); 0 = no figure."""
-
     def main(self) -> None:
-        from cues3d_ns.runs.evaluate import evaluate_run
-
         evaluate_run(self)
 
 
@@ -443,7 +379,8 @@ class Superpoints:
     """Segments smaller than this are merged into a neighbour (ScanNet's default 20)."""
 
     def main(self) -> None:
-        from cues3d_ns.core.superpoints import read_mesh, segment_mesh, superpoint_stats, write_segs_json
+        from cues3d_ns.core.superpoints import segment_mesh, superpoint_stats
+        from cues3d_ns.io.superpoints import read_mesh, write_segs_json
 
         xyz, tri = read_mesh(self.mesh)
         seg = segment_mesh(xyz, tri, self.kthresh, self.seg_min_verts)
@@ -451,71 +388,6 @@ class Superpoints:
         stats = superpoint_stats(seg)
         CONSOLE.print(f"Wrote {stats['superpoints']} superpoints over {len(xyz)} vertices "
                       f"(median {stats['median_vertices']:.0f} vertices) to {self.output}")
-
-
-def export_points(cmd: Export, pipeline=None) -> None:
-    import numpy as np
-
-    from cues3d_ns.io import export as ex
-    from cues3d_ns.runs.session import (dataparser_frame, fused_surface_points, instance_scores, load_pipeline,
-                                     project_labels, to_input_frame, to_model_frame)
-
-    if pipeline is None:
-        _, pipeline, _ = load_pipeline(cmd.load_config, test_mode="inference")
-    transform, scale = dataparser_frame(pipeline)
-    if cmd.points is not None:
-        vertices = ex.read_ply(cmd.points)
-        xyz = np.stack([vertices["x"], vertices["y"], vertices["z"]], 1).astype(np.float64)
-        rgb = (np.stack([vertices[c] for c in ("red", "green", "blue")], 1) if "red" in vertices
-               else np.zeros((len(xyz), 3), np.uint8))
-        res = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance, cmd.min_accumulation)
-        instance, confidence = res["instance"], res["confidence"]
-        if cmd.superpoints is not None:
-            from cues3d_ns.core.superpoints import pool_labels, read_superpoints
-
-            # scores stay those of the projected vertices; the superpoints only complete the masks
-            ids0, scores0 = instance_scores(instance, confidence)
-            instance = pool_labels(instance, read_superpoints(cmd.superpoints, len(xyz))).astype(np.int32)
-            lut = np.zeros(int(max(ids0.max(initial=0), instance.max(initial=0))) + 1, np.float32)
-            lut[ids0] = scores0
-            confidence = lut[instance]
-    elif cmd.superpoints is not None:
-        raise SystemExit("cues3d export: --superpoints needs --points (superpoints are defined on that point cloud)")
-    else:
-        fused = fused_surface_points(pipeline, cmd.voxel_size, cmd.min_accumulation)
-        xyz = to_input_frame(fused["points"], transform, scale)
-        rgb, instance, confidence = fused["rgb"], fused["instance"], fused["confidence"]
-        if cmd.crop_margin >= 0:
-            centres = pipeline.datamanager.train_dataset.cameras.camera_to_worlds[:, :3, 3].cpu().numpy()
-            centres = to_input_frame(centres, transform, scale)
-            m = cmd.crop_margin * pipeline.config.metres_per_unit ** -1
-            keep = np.all((xyz >= centres.min(0) - m) & (xyz <= centres.max(0) + m), axis=1)
-            CONSOLE.print(f"Cropped to the camera box ± {cmd.crop_margin} m: kept {keep.sum()} of {len(xyz)} points")
-            xyz, rgb, instance, confidence = xyz[keep], rgb[keep], instance[keep], confidence[keep]
-    sem_state = pipeline.model.semantics
-    inst_class = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else np.zeros(pipeline.model.config.num_instances, np.int64)
-    semantic = inst_class[instance]
-    ids, scores = instance_scores(instance, confidence)
-    if cmd.format == "scannet":
-        scene = cmd.scene_name or Path(pipeline.datamanager.config.dataparser.data).resolve().name
-        data_root = Path(pipeline.datamanager.config.dataparser.data)
-        data_root = data_root.parent if data_root.suffix == ".json" else data_root
-        label_ids, note = ex.benchmark_label_ids(inst_class[ids], cmd.classes or data_root / "gt" / "classes.json",
-                                                 sem_state.class_names or None)
-        if note:
-            CONSOLE.print(f"[yellow]{note}")
-        path = ex.write_scannet_predictions(cmd.output, scene, instance, ids, scores, label_ids)
-        CONSOLE.print(f"Wrote {len(ids)} instance masks over {len(xyz)} points: {path}")
-        return
-    if cmd.color_by == "instance":
-        from cues3d_ns.core.palette import colorize_ids
-
-        rgb = colorize_ids(instance, pipeline.model.config.num_instances)
-    elif cmd.color_by == "semantic" and sem_state.has_classes:
-        rgb = (sem_state.class_colors.cpu().numpy()[semantic] * 255).astype(np.uint8)
-    ex.write_labelled_points(cmd.output, xyz, rgb, instance, semantic, ids, scores, inst_class[ids],
-                             sem_state.class_names or None)
-    CONSOLE.print(f"Wrote {len(xyz)} points, {len(ids)} instances: {cmd.output}")
 
 
 @dataclass
@@ -564,16 +436,17 @@ Commands = Union[
 
 def entrypoint() -> None:
     """Console script ``cues3d``."""
-    from cues3d_ns.data.convert.common import DatasetError
     from cues3d_ns.core.extras import MissingExtraError
+    from cues3d_ns.data.convert.common import DatasetError
     from cues3d_ns.data.sens import SensError
+    from cues3d_ns.io.ply import PlyError
 
     tyro.extras.set_accent_color("bright_yellow")
     command = tyro.cli(Commands, description="cues3d: the Cues3D tools around `ns-train cues3d` — data conversion, "
                                              "masks, phase 2, voting, queries, export, evaluation, batches.")
     try:
         command.main()
-    except (MissingExtraError, DatasetError, SensError) as err:  # a missing extra or a bad dataset: one line
+    except (MissingExtraError, DatasetError, PlyError, SensError) as err:  # a missing extra or a bad dataset: one line
         raise SystemExit(f"cues3d: {err}") from None
 
 

@@ -414,3 +414,10 @@ def rank_instances(
     ok[0] = False
     scores[ok] = emb[ok] @ query / norms[ok]
     return scores.astype(np.float32)
+
+
+def rank_with_embeddings(text: str, clip, embeddings: np.ndarray, top_k: int = 5) -> List[Tuple[int, float]]:
+    """The ``top_k`` instances most similar to ``text`` as [(instance id, score)], best first (finite scores only)."""
+    scores = rank_instances(text, clip, embeddings)
+    order = [int(i) for i in np.argsort(-scores, kind="stable") if np.isfinite(scores[i])]
+    return [(i, float(scores[i])) for i in order[:top_k]]

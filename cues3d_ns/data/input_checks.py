@@ -18,7 +18,7 @@ last step or never. ``Cues3DPipeline`` calls these at construction (ns-train's s
 - ``check_scene_extent`` — the metric size of the camera path against the 3D-mask thresholds (voxel 5 cm, τ_d
   7.5 cm): a warning when the units are probably not metres (COLMAP's arbitrary scale, millimetres).
 
-The check that a resumed label store matches the training cameras is in ``label_store.py`` (it happens while
+The check that a resumed label store matches the training cameras is in ``cues3d_ns.method.state.LabelStore`` (it happens while
 the checkpoint loads).
 """
 

@@ -41,14 +41,13 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Literal, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
-from cues3d_ns.io import safe_io
+from cues3d_ns.io import layout, safe_io
 from cues3d_ns.io.label_io import INSTANCE_DIR, INSTANCE_KEY, LabelDataError
 from cues3d_ns.io.progress import track
 
@@ -64,12 +63,10 @@ __all__ = [
     "import_masks",
     "generate_masks",
     "run_sam",
-    "MasksImport",
-    "MasksSam",
 ]
 
 DEFAULT_MIN_AREA_FRAC = 0.001
-RUN_STATE_NAME = ".cues3d_masks_run.json"  # in instances/ while a resumable run (masks sam) is unfinished
+RUN_STATE_NAME = layout.MASKS_RUN_STATE
 _CROPFORMER_EXTS = (".npz", ".pt", ".pth", ".png")
 
 
@@ -354,7 +351,7 @@ def _source_files(fmt: str, src: Path, stem: str) -> List[Path]:
 # ----------------------------------------------------------------------------------------------------------------
 def _scene(data: Path) -> Tuple[Path, Path, Dict[str, Any]]:
     data = Path(data)
-    tpath = data if data.suffix == ".json" else data / "transforms.json"
+    tpath = data if data.suffix == ".json" else data / layout.TRANSFORMS_FILE
     if not tpath.is_file():
         raise MaskImportError(f"{tpath}: missing (DATA must be a scene folder with transforms.json)")
     try:
@@ -588,9 +585,9 @@ def run_sam(data: Path, checkpoint: Path, model_type: str = "vit_b", points_per_
     ``model_type`` is a key of ``segment_anything.sam_model_registry`` (vit_b, vit_l, vit_h); the checkpoint is the
     official ``.pth`` state dict (``sam_vit_b_01ec64.pth``, ...), loaded on the CPU first (``weights_only``) and then
     moved to ``device`` (default: cuda when available). Resumable (:func:`generate_masks`)."""
-    from cues3d_ns.core.extras import import_extra
-
     import torch
+
+    from cues3d_ns.core.extras import import_extra
 
     sa = import_extra("sam", "cues3d masks sam")
     checkpoint = Path(checkpoint)
@@ -620,62 +617,3 @@ def run_sam(data: Path, checkpoint: Path, model_type: str = "vit_b", points_per_
     with torch.no_grad():
         return generate_masks(data, generator.generate, f"sam-{model_type}", settings, min_area_frac, overwrite,
                               verbose)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# CLI commands (tyro; wired by cues3d_ns.cli)
-# ----------------------------------------------------------------------------------------------------------------
-@dataclass
-class MasksImport:
-    """Import saved 2D masks (CropFormer, SAM amg.py, or label PNGs) as DATA/instances/<stem>.png."""
-
-    format: Literal["cropformer", "sam", "png"]
-    """Source format: cropformer (<stem>.png id map or .npz pred_masks/pred_scores), sam (amg.py folders or coco_rle json), png (id or colour maps)."""
-    src: Path
-    """Folder with one output per image, named by the image stem."""
-    data: Path
-    """Scene folder (with transforms.json) to write instances/ into."""
-    min_area_frac: float = DEFAULT_MIN_AREA_FRAC
-    """Drop masks smaller than this fraction of the image (before and after overlap resolution)."""
-    score_key: str = "predicted_iou"
-    """SAM: the metadata/annotation field used as score (predicted_iou or stability_score)."""
-    overwrite: bool = False
-    """Replace existing DATA/instances/<stem>.png files."""
-    allow_missing: bool = False
-    """Write empty masks for images without a source file instead of stopping."""
-
-    def main(self) -> None:
-        import_masks(self.format, self.src, self.data, min_area_frac=self.min_area_frac, score_key=self.score_key,
-                     overwrite=self.overwrite, allow_missing=self.allow_missing)
-
-
-@dataclass
-class MasksSam:
-    """Run SAM's automatic mask generator (local checkpoint, no download) on every image and write DATA/instances/."""
-
-    data: Path
-    """Scene folder (with transforms.json)."""
-    checkpoint: Path
-    """Local SAM checkpoint (e.g. sam_vit_b_01ec64.pth)."""
-    model_type: Literal["vit_b", "vit_l", "vit_h"] = "vit_b"
-    """vit_b, vit_l or vit_h (must match the checkpoint)."""
-    points_per_side: int = 32
-    """Grid of point prompts per image side."""
-    points_per_batch: int = 64
-    """Prompts run at once (lower it if memory is short)."""
-    pred_iou_thresh: float = 0.88
-    """SAM's predicted-IoU filter."""
-    stability_score_thresh: float = 0.95
-    """SAM's stability-score filter."""
-    device: Optional[str] = None
-    """cpu or cuda (default: cuda when torch sees a GPU)."""
-    min_area_frac: float = DEFAULT_MIN_AREA_FRAC
-    """Drop masks smaller than this fraction of the image."""
-    overwrite: bool = False
-    """Replace existing DATA/instances/<stem>.png files (without it, a rerun resumes an unfinished run with the same settings)."""
-
-    def main(self) -> None:
-        run_sam(self.data, self.checkpoint, model_type=self.model_type, points_per_side=self.points_per_side,
-                device=self.device, min_area_frac=self.min_area_frac, pred_iou_thresh=self.pred_iou_thresh,
-                stability_score_thresh=self.stability_score_thresh, points_per_batch=self.points_per_batch,
-                overwrite=self.overwrite)

@@ -43,13 +43,13 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from cues3d_ns.io import layout as scene_files
 from cues3d_ns.io import safe_io
 
 __all__ = [
     "CLASSES",
     "BASIC_CLASSES",
     "SMALL_CLASSES",
-    "STUFF_CLASSES",
     "LAYOUTS",
     "DEFAULT_LAYOUT",
     "layout_objects",
@@ -97,7 +97,6 @@ CLASSES: Tuple[str, ...] = (
     "toy",
     "bottle",
 )
-STUFF_CLASSES: Tuple[str, ...] = ("wall", "floor", "ceiling")
 CLASS_ID: Dict[str, int] = {name: i for i, name in enumerate(CLASSES)}
 BASIC_CLASSES: Tuple[str, ...] = CLASSES[: CLASS_ID["door"] + 1]
 """The class list of the basic layout (what ``classes.txt`` held before the small things existed)."""
@@ -717,7 +716,7 @@ def _check_scene(scene: Scene, eps: float = 1e-6) -> None:
         i, j = bad[0]
         names = [scene.instances[scene.box_instance[b] - 1]["name"] for b in (i, j)]
         raise AssertionError(f"synthetic scene objects intersect: {names[0]} and {names[1]}")
-    things = scene.instance_class[scene.box_instance] > len(STUFF_CLASSES)
+    things = scene.instance_class[scene.box_instance] > len(scene_files.STUFF_CLASSES)
     room = np.array(scene.room)
     if np.any(scene.lo[things] < -eps) or np.any(scene.hi[things] > room + eps):
         raise AssertionError("synthetic scene object outside the room")
@@ -929,7 +928,7 @@ def simulate_segmenter(
     noise = noise or SegmenterNoise()
     h, w = gt_instance.shape
     area_img = float(h * w)
-    n_stuff = len(STUFF_CLASSES)
+    n_stuff = len(scene_files.STUFF_CLASSES)
     events: dict = {"drops": [], "merges": [], "splits": [], "disconnected": []}
 
     # 1) one mask per GT object, optionally one per connected visible part
@@ -1046,7 +1045,7 @@ def simulate_semantics(
         if gid == 0:
             continue
         name = CLASSES[cls_of[gid]]
-        p = noise.semantic_confusion_prob * (noise.stuff_confusion_scale if name in STUFF_CLASSES else 1.0)
+        p = noise.semantic_confusion_prob * (noise.stuff_confusion_scale if name in scene_files.STUFF_CLASSES else 1.0)
         if name in CONFUSIONS and rng.random() < p:
             alts, wts = zip(*CONFUSIONS[name])
             wts = np.asarray(wts) / np.sum(wts)
@@ -1157,14 +1156,15 @@ def write_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, instance: np.ndarray
 # --------------------------------------------------------------------------------------------------------------
 # Dataset writer
 # --------------------------------------------------------------------------------------------------------------
-_FRAME_DIRS = ("images", "instances", "semantics", "gt/instance", "gt/semantic", "gt/depth")
+_FRAME_DIRS = (scene_files.IMAGES_DIR, scene_files.INSTANCE_DIR, scene_files.SEMANTIC_DIR, f"{scene_files.GT_DIR}/{scene_files.GT_INSTANCE_DIR}",
+               f"{scene_files.GT_DIR}/{scene_files.GT_SEMANTIC_DIR}", f"{scene_files.GT_DIR}/{scene_files.GT_DEPTH_DIR}")
 
 
 def _prepare_output(output: Path) -> None:
     """Create the layout.  A non-empty directory is only reused if it is a previous synth output (then our
     stale frame files are removed so a run with fewer frames leaves no leftovers)."""
     if output.exists() and any(output.iterdir()):
-        meta = output / "transforms.json"
+        meta = output / scene_files.TRANSFORMS_FILE
         ok = False
         if meta.is_file():
             try:
@@ -1234,9 +1234,9 @@ def generate_scene(
             sim_sem, conf = simulate_semantics(gt_inst, scene.instance_class, sim_inst, _frame_rng(seed, i, 2),
                                                noise, maps)
             name = f"frame_{i:05d}.png"
-            _imwrite(output / "images" / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            _imwrite(output / "instances" / name, sim_inst.astype(np.uint16))
-            _imwrite(output / "semantics" / name, sim_sem.astype(np.uint8))
+            _imwrite(output / scene_files.IMAGES_DIR / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            _imwrite(output / scene_files.INSTANCE_DIR / name, sim_inst.astype(np.uint16))
+            _imwrite(output / scene_files.SEMANTIC_DIR / name, sim_sem.astype(np.uint8))
             _imwrite(output / "gt/instance" / name, gt_inst.astype(np.uint16))
             _imwrite(output / "gt/semantic" / name, gt_sem.astype(np.uint8))
             _imwrite(output / "gt/depth" / name, np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16))
@@ -1272,25 +1272,25 @@ def generate_scene(
         "cues3d_synth": {"seed": int(seed), "version": SYNTH_VERSION, "generator": "cues3d_ns.data.synth",
                          "layout": layout},
     }
-    safe_io.replace_user_file(output / "transforms.json", json.dumps(transforms, indent=2))
-    safe_io.write_text(output / "classes.txt", "\n".join(classes) + "\n")
-    gt = output / "gt"
+    safe_io.replace_user_file(output / scene_files.TRANSFORMS_FILE, json.dumps(transforms, indent=2))
+    safe_io.write_text(output / scene_files.CLASSES_FILE, "\n".join(classes) + "\n")
+    gt = output / scene_files.GT_DIR
     # No benchmark_id: the synth room's benchmark label space is its own class ids (export maps them 1:1).
-    safe_io.write_text(gt / "classes.json",
-        json.dumps([{"id": i, "name": n, "stuff": n in STUFF_CLASSES} for i, n in enumerate(classes)], indent=2)
+    safe_io.write_text(gt / scene_files.GT_CLASSES_FILE,
+        json.dumps([{"id": i, "name": n, "stuff": n in scene_files.STUFF_CLASSES} for i, n in enumerate(classes)], indent=2)
     )
     safe_io.write_text(gt / "instances.json", json.dumps(scene.instances, indent=2))
 
     xyz, prgb, pinst, psem, pface = sample_surface_points(scene, _frame_rng(seed, 0, 3), with_face=True)
-    write_ply(gt / "points.ply", xyz, prgb, pinst, psem)
+    write_ply(gt / scene_files.GT_POINTS_FILE, xyz, prgb, pinst, psem)
     # The same vertices as a triangle mesh, for `cues3d superpoints gt/mesh.ply` (ScanNet ships its scan as a mesh).
-    from cues3d_ns.core.superpoints import write_mesh
+    from cues3d_ns.io.superpoints import write_mesh
 
-    write_mesh(gt / "mesh.ply", xyz, surface_triangles(xyz, pface), prgb)
+    write_mesh(gt / scene_files.GT_MESH_FILE, xyz, surface_triangles(xyz, pface), prgb)
     labels = psem.astype(np.int64) * 1000 + pinst
-    safe_io.write_text(gt / "points_labels.txt", "\n".join(map(str, labels.tolist())) + "\n")
+    safe_io.write_text(gt / scene_files.GT_POINT_LABELS_FILE, "\n".join(map(str, labels.tolist())) + "\n")
 
-    n_stuff = sum(1 for inst in scene.instances if CLASSES[inst["class_id"]] in STUFF_CLASSES)
+    n_stuff = sum(1 for inst in scene.instances if CLASSES[inst["class_id"]] in scene_files.STUFF_CLASSES)
     small = [inst for inst in scene.instances if CLASSES[inst["class_id"]] in SMALL_CLASSES]
     # mean GT pixel area of each small thing over the frames it appears in (what eval's size buckets use)
     small_area = {inst["name"]: round(float(area[inst["id"]] / seen[inst["id"]]), 1) if seen[inst["id"]] else 0.0

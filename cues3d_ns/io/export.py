@@ -1,59 +1,14 @@
-"""Writing labelled 3D output: PLY, NPZ and the ScanNet benchmark prediction layout (numpy only).
-
-PLY is written with plain numpy (binary little-endian, scalar vertex properties) so the core never needs open3d;
-the files open in open3d, MeshLab and CloudCompare. ``read_ply`` reads the vertices of ascii or binary PLYs (e.g.
-ScanNet's ``*_vh_clean_2.ply``), ignoring faces.
-"""
+"""Writing labelled 3D output: PLY (``cues3d_ns.io.ply``), NPZ and the ScanNet benchmark prediction layout."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
 from cues3d_ns.io import safe_io
-
-_NUMPY_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float",
-                 "f8": "double"}
-
-
-def write_ply(path: Path, properties: Dict[str, np.ndarray]) -> None:
-    """Write a vertex-only binary PLY; ``properties`` maps names (x, y, z, red, …) to (N,) arrays, in order."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    n = len(next(iter(properties.values())))
-    dtype = []
-    for name, values in properties.items():
-        values = np.asarray(values)
-        if len(values) != n:
-            raise ValueError(f"property {name} has {len(values)} values, expected {n}")
-        dtype.append((name, values.dtype.newbyteorder("<").str))
-    data = np.empty(n, dtype=dtype)
-    for name, values in properties.items():
-        data[name] = values
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
-    header += [f"property {_NUMPY_TO_PLY[np.dtype(t).str[1:]]} {name}" for name, t in dtype]
-    header.append("end_header")
-    with safe_io.atomic_open(path, "wb", what="PLY file") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(data.tobytes())
-
-
-def read_ply(path: Path) -> Dict[str, np.ndarray]:
-    """Vertex properties of a PLY file (ascii or binary little/big endian) as a dict of arrays; faces ignored.
-
-    One reader for the whole package: it is :func:`cues3d_ns.data.convert.common.read_ply_vertices` (raises a ValueError
-    subclass naming the file on malformed input).
-    """
-    from cues3d_ns.data.convert.common import read_ply_vertices
-
-    return read_ply_vertices(path)
-
-
-def ply_points(path: Path) -> np.ndarray:
-    v = read_ply(path)
-    return np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+from cues3d_ns.io.ply import write_ply
 
 
 def write_labelled_points(path: Path, xyz: np.ndarray, rgb: np.ndarray, instance: np.ndarray,

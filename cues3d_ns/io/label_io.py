@@ -19,14 +19,14 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 
+from cues3d_ns.io import layout
+
 LOGGER = logging.getLogger(__name__)
 
-INSTANCE_KEY = "instance_file_path"
-SEMANTIC_KEY = "semantic_file_path"
-INSTANCE_DIR = "instances"
-SEMANTIC_DIR = "semantics"
-CLASSES_FILE = "classes.txt"
-"""The scene's class list (one name per line, line i is class i, line 0 'unlabeled')."""
+# The keys and folders of the label maps (defined in layout, named here for the readers below and old imports).
+INSTANCE_KEY, SEMANTIC_KEY = layout.INSTANCE_KEY, layout.SEMANTIC_KEY
+INSTANCE_DIR, SEMANTIC_DIR = layout.INSTANCE_DIR, layout.SEMANTIC_DIR
+CLASSES_FILE = layout.CLASSES_FILE
 
 
 class LabelDataError(ValueError):
@@ -36,7 +36,7 @@ class LabelDataError(ValueError):
 def _transforms_file(data: Path) -> Optional[Path]:
     if data.suffix == ".json" and data.is_file():
         return data
-    candidate = data / "transforms.json"
+    candidate = data / layout.TRANSFORMS_FILE
     return candidate if candidate.is_file() else None
 
 

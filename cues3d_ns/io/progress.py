@@ -1,12 +1,13 @@
 """Progress bars for the long loops over frames (converters, mask import, SAM, CLIP): description, bar, done/total,
 elapsed time and ETA, on nerfstudio's console when nerfstudio is installed (so bars and its log lines share one
-console), else on a plain rich console — the pure modules (datasets, mask_import) stay usable without it.
+console) when nerfstudio is loaded, else on a plain rich console — the data layer never imports nerfstudio.
 
 Bars are transient: once a loop finishes its bar disappears and the summary table printed after it stays.
 """
 
 from __future__ import annotations
 
+import sys
 from typing import Iterable, Iterator, Optional, TypeVar
 
 from rich.console import Console
@@ -17,16 +18,15 @@ _FALLBACK: Optional[Console] = None
 
 
 def console() -> Console:
-    """nerfstudio's ``CONSOLE`` (rich_utils imports nothing but rich), else one shared rich console."""
+    """nerfstudio's ``CONSOLE`` when nerfstudio is loaded (every ``cues3d`` and ``ns-*`` command loads it), else one
+    shared rich console: this layer never imports nerfstudio itself."""
     global _FALLBACK
-    try:
-        from nerfstudio.utils.rich_utils import CONSOLE
-
-        return CONSOLE
-    except ImportError:  # pragma: no cover - nerfstudio is a dependency; the converters work without it
-        if _FALLBACK is None:
-            _FALLBACK = Console()
-        return _FALLBACK
+    rich_utils = sys.modules.get("nerfstudio.utils.rich_utils")
+    if rich_utils is not None:
+        return rich_utils.CONSOLE
+    if _FALLBACK is None:
+        _FALLBACK = Console()
+    return _FALLBACK
 
 
 def progress_bar(transient: bool = True, disable: bool = False) -> Progress:

@@ -32,6 +32,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 
 import numpy as np
 
+from cues3d_ns.io import layout
 from cues3d_ns.io.label_io import LabelDataError
 
 LOGGER = logging.getLogger(__name__)
@@ -365,7 +366,7 @@ def latest_complete_checkpoint(folder: PathLike, warn: Optional[Callable[[str], 
     return None
 
 
-SCENE_INPUT_FOLDERS = ("gt", "instances", "semantics", "images")
+SCENE_INPUT_FOLDERS = layout.SCENE_INPUT_FOLDERS
 """Folders of a scene (next to its transforms.json) that hold user input or ground truth: never written into
 by our outputs unless asked (``--into-scene``)."""
 
@@ -374,7 +375,7 @@ def scene_input_folder(path: PathLike) -> Optional[Path]:
     """The scene input folder (``SCENE/gt``, ``SCENE/instances``, ...) that ``path`` is or lies in, else None."""
     p = Path(path).resolve()
     for folder in (p, *p.parents):
-        if folder.name in SCENE_INPUT_FOLDERS and (folder.parent / "transforms.json").is_file():
+        if folder.name in SCENE_INPUT_FOLDERS and (folder.parent / layout.TRANSFORMS_FILE).is_file():
             return folder
     return None
 

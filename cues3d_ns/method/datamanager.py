@@ -28,7 +28,7 @@ from nerfstudio.data.pixel_samplers import PixelSampler, PixelSamplerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from cues3d_ns.io import label_io
-from cues3d_ns.method.state import LabelStore
+from cues3d_ns.method.state import PHASE_HUNGARIAN, LabelStore
 
 INSTANCE_RAY_BUNDLE = "instance_ray_bundle"
 """Batch key of the phase-1 per-image instance rays (a RayBundle; rendered by the pipeline)."""
@@ -176,12 +176,12 @@ class Cues3DDataManager(VanillaDataManager):
     def next_train(self, step: int) -> Tuple[RayBundle, Dict]:
         store = self._label_store
         # The phase comes from the checkpointed store, not the step number, so a resume samples correctly.
-        phase = int(store.phase) if store is not None else 1
+        phase = int(store.phase) if store is not None else PHASE_HUNGARIAN
         ray_bundle, batch = super().next_train(step)
         if store is None or store.is_empty:
             return ray_bundle, batch
         batch["instance_phase"] = phase
-        if phase == 1:
+        if phase == PHASE_HUNGARIAN:
             drawn = self.instance_batch()
             if drawn is not None:
                 batch[INSTANCE_RAY_BUNDLE], batch[INSTANCE_INDICES], batch["instance_labels"] = drawn

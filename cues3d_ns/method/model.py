@@ -14,7 +14,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Type
+from typing import Dict, List, Optional, Sequence, Tuple, Type
 from unittest import mock
 
 import torch
@@ -27,14 +27,11 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 
-from cues3d_ns.method.instance_field import InstanceField
 from cues3d_ns.core.losses import hungarian_instance_loss, instance_cross_entropy
 from cues3d_ns.core.palette import instance_palette
-from cues3d_ns.method.semantic_state import SemanticState
+from cues3d_ns.method.instance_field import InstanceField
+from cues3d_ns.method.state import PHASE_HUNGARIAN, SemanticState
 from cues3d_ns.method.viewer_controls import InstanceViewerControls
-
-PHASE_HUNGARIAN = 1
-PHASE_CROSS_ENTROPY = 3
 
 
 class _LazyLPIPS:
@@ -133,7 +130,10 @@ class Cues3DModel(NerfactoModel):
         # Phase 3 trains the instance head on the all-image batch; the pipeline turns this off in phase 1.
         self.instance_head_on_train_batch = True
         # Viewer GUI (click-to-select, show-only-selected, text query); holds no parameters.
-        self.viewer_controls = InstanceViewerControls(self, query_fn=self.query_instances)
+        self.viewer_controls = InstanceViewerControls(pick=self.instance_at_ray, describe=self.describe_instance,
+                                                      query=self.query_instances)
+        # CLIP for the viewer's text box, loaded on the first query (not a submodule: not in the checkpoint).
+        object.__setattr__(self, "_clip_cache", {})
 
     def get_param_groups(self) -> Dict[str, List[torch.nn.Parameter]]:
         groups = super().get_param_groups()
@@ -178,11 +178,60 @@ class Cues3DModel(NerfactoModel):
             out.update(sem)
         return out
 
-    def query_instances(self, text: str):
-        """Open-vocabulary instance query for the viewer: [(instance id, score)] best first (needs CLIP weights)."""
-        from cues3d_ns.runs.query import rank_instances_for_model
+    def query_instances(self, text: str, top_k: int = 5) -> List[Tuple[int, float]]:
+        """Open-vocabulary instance query for the viewer: [(instance id, score)] best first.
 
-        return rank_instances_for_model(self, text)
+        Needs ``clip_checkpoint`` in the model config and instance features stored by ``cues3d query``; the CLIP
+        model is loaded on the first query and kept on this model.
+        """
+        from cues3d_ns.core.clip_features import load_clip, rank_with_embeddings
+
+        cfg = self.config
+        if cfg.clip_checkpoint is None:
+            raise RuntimeError("no CLIP weights configured: --pipeline.model.clip-checkpoint PATH")
+        emb = self.semantics.instance_embeddings
+        if emb.numel() == 0:
+            raise RuntimeError("no instance features yet: run `cues3d query --load-config RUN/config.yml ...` once")
+        key = (cfg.clip_model, str(cfg.clip_checkpoint), str(self.device), str(cfg.clip_config_file))
+        if key not in self._clip_cache:
+            self._clip_cache[key] = load_clip(cfg.clip_model, cfg.clip_checkpoint, str(self.device),
+                                              config_file=cfg.clip_config_file)
+        return rank_with_embeddings(text, self._clip_cache[key], emb.cpu().numpy(), top_k)
+
+    @torch.no_grad()
+    def instance_at_ray(self, origin: Sequence[float], direction: Sequence[float]) -> Dict[str, float]:
+        """Render one ray and return the instance it hits: ``{"id", "confidence", "depth"}``."""
+        device = self.device
+        d = torch.tensor([direction], dtype=torch.float32, device=device)
+        d = d / d.norm(dim=-1, keepdim=True)
+        bundle = RayBundle(
+            origins=torch.tensor([origin], dtype=torch.float32, device=device),
+            directions=d,
+            pixel_area=torch.full((1, 1), 1e-6, device=device),
+            camera_indices=torch.zeros((1, 1), dtype=torch.long, device=device),
+        )
+        was_training = self.training
+        self.eval()
+        try:
+            out = self(bundle)
+        finally:
+            self.train(was_training)
+        acc = float(out["accumulation"].reshape(-1)[0])
+        return {
+            "id": int(out["instance_id"].reshape(-1)[0]),
+            "confidence": float(out["instance_accumulation"].reshape(-1)[0]) / max(acc, 1e-6),
+            "depth": float(out["depth"].reshape(-1)[0]),
+        }
+
+    def describe_instance(self, instance_id: int, confidence: float) -> str:
+        """The viewer's text for a selected instance: ``#id class (p=confidence)``."""
+        sem = self.semantics
+        label = ""
+        if sem.has_classes:
+            names = sem.class_names
+            cls = int(sem.instance_class[instance_id])
+            label = f" {names[cls] if cls < len(names) else cls}"
+        return f"#{instance_id}{label} (p={confidence:.2f})"
 
     def get_outputs(self, ray_bundle: RayBundle):
         # Nerfacto.get_outputs, plus the instance head on the final samples (Nerfacto drops them in eval).

@@ -29,18 +29,30 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from cues3d_ns.method.datamanager import INSTANCE_INDICES, INSTANCE_RAY_BUNDLE, Cues3DDataManager, Cues3DDataManagerConfig
 from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups
-from cues3d_ns.data import input_checks
-from cues3d_ns.io import safe_io
-from cues3d_ns.method.state import LabelStore
-from cues3d_ns.method.rng_state import RngState
 from cues3d_ns.core.grouping_metrics import grouping_scores
-from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
-from cues3d_ns.core.mask_extraction import (MaskSet, corrected_maps, drop_small_pieces, erode_masks, majority_rendered_ids,
-                                       mask_gt_objects, resize_labels, usable_depth)
+from cues3d_ns.core.mask_extraction import (
+    MaskSet,
+    corrected_maps,
+    drop_small_pieces,
+    erode_masks,
+    majority_rendered_ids,
+    mask_gt_objects,
+    resize_labels,
+    usable_depth,
+)
 from cues3d_ns.core.palette import colorize_ids
-from cues3d_ns.method.model import PHASE_CROSS_ENTROPY, PHASE_HUNGARIAN, Cues3DModel, Cues3DModelConfig
+from cues3d_ns.data import input_checks
+from cues3d_ns.io import layout, safe_io
+from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
+from cues3d_ns.method.datamanager import (
+    INSTANCE_INDICES,
+    INSTANCE_RAY_BUNDLE,
+    Cues3DDataManager,
+    Cues3DDataManagerConfig,
+)
+from cues3d_ns.method.model import Cues3DModel, Cues3DModelConfig
+from cues3d_ns.method.state import PHASE_CROSS_ENTROPY, PHASE_HUNGARIAN, LabelStore, RngState
 
 PHASE2_VIEWS_FILE = "phase2_views.png"
 """Run-folder image of a few training views: rendered RGB | rendered IDs M̂ | corrected IDs M̃."""
@@ -119,7 +131,7 @@ class Cues3DPipeline(VanillaPipeline):
                 CONSOLE.print(f"[bold yellow]Warning:[/bold yellow] {escape(warning)}", soft_wrap=True)
         self.labels.to(device)
         self.datamanager.attach_label_store(self.labels)
-        # RNG states into every checkpoint, so a resumed run continues bit for bit (see rng_state.py).
+        # RNG states into every checkpoint, so a resumed run continues bit for bit (see RngState in state.py).
         self.rng = RngState()
         self.rng.register("instance_batch", self.datamanager.rng_state, self.datamanager.set_rng_state)
         sampler = self.model.proposal_sampler
@@ -279,9 +291,7 @@ class Cues3DPipeline(VanillaPipeline):
                 )
             )
         if apply:
-            self.labels.set_maps(new_maps)
-            self.labels.phase.fill_(PHASE_CROSS_ENTROPY)
-            self.labels.num_instances.fill_(cstats["instances"])
+            self.labels.start_cross_entropy_phase(new_maps, cstats["instances"])
         CONSOLE.print(
             f"Phase 2: {stats['masks']} masks in {stats['groups']} rendered groups → {stats['instances']} instances "
             f"(extraction {stats['extraction_seconds']} s, disambiguation {stats['disambiguation_seconds']} s)"
@@ -304,11 +314,11 @@ class Cues3DPipeline(VanillaPipeline):
         if out is not None:
             out = Path(out)
             out.mkdir(parents=True, exist_ok=True)
-            safe_io.write_json(out / "phase2_summary.json", stats)
-            safe_io.save_npz(out / "phase2_masks.npz", frame=np.asarray(masks.frame), mask_id=np.asarray(masks.mask_id),
+            safe_io.write_json(out / layout.PHASE2_SUMMARY_FILE, stats)
+            safe_io.save_npz(out / layout.PHASE2_MASKS_FILE, frame=np.asarray(masks.frame), mask_id=np.asarray(masks.mask_id),
                                 group_id=np.asarray(masks.group_ids), new_id=np.asarray(new_ids), area=np.asarray(masks.area))
             if self.config.save_corrected_maps:
-                self.write_label_pngs(new_maps, out / "corrected_instances")
+                self.write_label_pngs(new_maps, out / layout.CORRECTED_MAPS_DIR)
         self.write_previews(previews, new_maps, step, out)
         return stats
 
@@ -316,7 +326,7 @@ class Cues3DPipeline(VanillaPipeline):
         """ARI/NMI of the masks' grouping against GT objects, before (rendered IDs, M̂) and after disambiguation."""
         gt_dir = self.config.gt_instance_dir
         if gt_dir is None:
-            candidate = data_root(Path(self.datamanager.config.dataparser.data)) / "gt" / "instance"
+            candidate = data_root(Path(self.datamanager.config.dataparser.data)) / layout.GT_DIR / layout.GT_INSTANCE_DIR
             gt_dir = candidate if candidate.is_dir() else None
         if gt_dir is None or len(masks) == 0:
             return None
@@ -336,7 +346,7 @@ class Cues3DPipeline(VanillaPipeline):
 
     def after_training(self, run_dir: Path) -> None:
         """Multi-view semantic voting when the scene has 2D semantic maps (the trainer saves the checkpoint after)."""
-        from cues3d_ns.runs.session import save_vote_result, vote_semantics
+        from cues3d_ns.method.voting import save_vote_result, vote_semantics
 
         if self.phase != PHASE_CROSS_ENTROPY:
             return

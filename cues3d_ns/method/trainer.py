@@ -113,7 +113,7 @@ class Cues3DTrainer(Trainer):
     def _restore(self, path: Path, state: Dict[str, Any]) -> None:
         try:
             self.pipeline.load_pipeline(state["pipeline"], state["step"])
-        except LabelDataError as err:  # the label store does not match the training cameras (label_store.py)
+        except LabelDataError as err:  # the label store does not match the training cameras (LabelStore in state.py)
             raise CheckpointError(f"{path}: {err}") from None
         self._start_step = state["step"] + 1
         self.optimizers.load_optimizers(state["optimizers"])

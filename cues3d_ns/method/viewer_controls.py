@@ -4,49 +4,23 @@ nerfstudio collects every ``ViewerElement`` / ``ViewerControl`` it finds on the 
 controls live on a parameter-free ``nn.Module`` attached to the model (nothing of it is in the checkpoint).
 The selection changes the model's instance renders (``instance_rgb`` / ``instance_overlay`` / ``panoptic_rgb``):
 the selected instances keep their colour and the rest are dimmed, or hidden with "show only selected".
+
+The controls never name the model: the model hands in three callables, ``pick`` (a viewer click's ray → the
+instance it hits), ``describe`` (an instance and its confidence → the label shown) and ``query`` (a text → ranked
+instances).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
 
-from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.utils.rich_utils import CONSOLE
 from nerfstudio.viewer.viewer_elements import ViewerButton, ViewerCheckbox, ViewerClick, ViewerControl, ViewerText
 
-if TYPE_CHECKING:  # pragma: no cover
-    from cues3d_ns.method.model import Cues3DModel
-
 DIM = 0.2  # brightness of not-selected instances
-
-
-@torch.no_grad()
-def instance_at_ray(model: "Cues3DModel", origin: Sequence[float], direction: Sequence[float]) -> Dict[str, float]:
-    """Render one ray and return the instance it hits: ``{"id", "confidence", "depth"}``."""
-    device = model.device
-    d = torch.tensor([direction], dtype=torch.float32, device=device)
-    d = d / d.norm(dim=-1, keepdim=True)
-    bundle = RayBundle(
-        origins=torch.tensor([origin], dtype=torch.float32, device=device),
-        directions=d,
-        pixel_area=torch.full((1, 1), 1e-6, device=device),
-        camera_indices=torch.zeros((1, 1), dtype=torch.long, device=device),
-    )
-    was_training = model.training
-    model.eval()
-    try:
-        out = model(bundle)
-    finally:
-        model.train(was_training)
-    acc = float(out["accumulation"].reshape(-1)[0])
-    return {
-        "id": int(out["instance_id"].reshape(-1)[0]),
-        "confidence": float(out["instance_accumulation"].reshape(-1)[0]) / max(acc, 1e-6),
-        "depth": float(out["depth"].reshape(-1)[0]),
-    }
 
 
 def apply_selection(colors: Tensor, ids: Tensor, selected: Sequence[int], only_selected: bool) -> Tensor:
@@ -60,11 +34,19 @@ def apply_selection(colors: Tensor, ids: Tensor, selected: Sequence[int], only_s
 class InstanceViewerControls(nn.Module):
     """Viewer GUI for a Cues3D model (see module docstring)."""
 
-    def __init__(self, model: "Cues3DModel", query_fn: Optional[Callable[[str], List[Tuple[int, float]]]] = None) -> None:
+    def __init__(self, pick: Callable[[Sequence[float], Sequence[float]], Dict[str, float]],
+                 describe: Callable[[int, float], str],
+                 query: Optional[Callable[[str], List[Tuple[int, float]]]] = None) -> None:
+        """Args:
+            pick: ``(origin, direction)`` of a clicked ray → ``{"id", "confidence", "depth"}`` of the instance it hits.
+            describe: ``(instance id, confidence)`` → the text shown for a selected instance.
+            query: a text → ``[(instance id, score)]`` best first (the CLIP text box); None: no text queries.
+        """
         super().__init__()
-        # A plain reference (not a submodule): the model owns this module, not the other way round.
-        object.__setattr__(self, "_model", model)
-        self._query_fn = query_fn
+        # Plain callables (bound methods of the model), not submodules: the model owns this module, not the other way.
+        self._pick = pick
+        self._describe = describe
+        self._query_fn = query
         self.selected: List[int] = []
         self.viewer_control = ViewerControl()
         self.select_button = ViewerButton("Select instance (then click the scene)", cb_hook=self._arm_click)
@@ -84,17 +66,11 @@ class InstanceViewerControls(nn.Module):
         self._rerender()
 
     def describe(self, instance_id: int, confidence: float) -> str:
-        sem = self._model.semantics
-        label = ""
-        if sem.has_classes:
-            names = sem.class_names
-            cls = int(sem.instance_class[instance_id])
-            label = f" {names[cls] if cls < len(names) else cls}"
-        return f"#{instance_id}{label} (p={confidence:.2f})"
+        return self._describe(instance_id, confidence)
 
     # ------------------------------------------------------------------ callbacks
     def on_click(self, click: ViewerClick) -> None:
-        hit = instance_at_ray(self._model, click.origin, click.direction)
+        hit = self._pick(click.origin, click.direction)
         CONSOLE.print(f"Viewer click → instance {hit['id']} (p={hit['confidence']:.2f})")
         self.set_selection([hit["id"]], self.describe(hit["id"], hit["confidence"]))
         try:

@@ -37,13 +37,11 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Literal, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence
 
-import tyro
-
-from cues3d_ns.io import safe_io
+from cues3d_ns.io import layout, safe_io
 from cues3d_ns.runs.eval_summary import EVAL_JSON, SUMMARY_MD
 
 LOG_FILE = "batch.log"
@@ -56,8 +54,8 @@ PREPARED_FILE = "prepared.json"
 """DIR/<scene>/prepared.json: convert + masks finished for a DATASET:SRC scene (not redone on a re-run)."""
 DATA_DIR = "data"
 RUN_TIMESTAMP = "run"
-# Written by cues3d_ns.runs.session.save_vote_result; its presence means the run has semantic votes.
-VOTES_FILE = "instance_classes.json"
+# Written by cues3d_ns.method.voting.save_vote_result; its presence means the run has semantic votes.
+VOTES_FILE = layout.INSTANCE_CLASSES_FILE
 DATASETS = ("scannet", "replica", "scannetpp")
 MASK_FORMATS = ("cropformer", "sam", "png")
 LINE_OPTIONS = ("name", "gt", "masks", "sam_checkpoint", "convert", "masks_args")
@@ -137,7 +135,7 @@ def parse_scene_list(path: Path, output: Path) -> List[SceneSpec]:
                 raise BatchError(f"{where}: {src}: {dataset} source folder not found")
             name = opts.get("name", src.name)
             data = output / name / DATA_DIR
-            spec = SceneSpec(name, where, data, resolve(opts["gt"]) if "gt" in opts else data / "gt", dataset, src,
+            spec = SceneSpec(name, where, data, resolve(opts["gt"]) if "gt" in opts else data / layout.GT_DIR, dataset, src,
                              convert_args=shlex.split(opts.get("convert", "")),
                              masks_args=shlex.split(opts.get("masks_args", "")))
             if "masks" in opts:
@@ -157,14 +155,14 @@ def parse_scene_list(path: Path, output: Path) -> List[SceneSpec]:
                                  "(cues3d masks import) or sam_checkpoint=FILE (cues3d masks sam)")
         else:
             data = resolve(head)
-            if not (data / "transforms.json").is_file():
+            if not (data / layout.TRANSFORMS_FILE).is_file():
                 raise BatchError(f"{where}: {data}: no transforms.json (not a prepared scene folder; a raw dataset "
                                  f"scene is written {'|'.join(DATASETS)}:SRC masks=FORMAT:FOLDER)")
             for key in ("masks", "sam_checkpoint", "convert", "masks_args"):
                 if key in opts:
                     raise BatchError(f"{where}: {key}= applies to {'|'.join(DATASETS)}:SRC lines only")
             name = opts.get("name", data.name)
-            spec = SceneSpec(name, where, data, resolve(opts["gt"]) if "gt" in opts else data / "gt")
+            spec = SceneSpec(name, where, data, resolve(opts["gt"]) if "gt" in opts else data / layout.GT_DIR)
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name) or name in RESERVED_NAMES:
             raise BatchError(f"{where}: scene name '{name}' is not usable as a folder name under {output} "
                              "(letters, digits, . _ -; set one with name=...)")
@@ -201,7 +199,7 @@ def run_dir(cfg: TaskConfig, spec: SceneSpec) -> Path:
 
 
 def has_gt(spec: SceneSpec) -> bool:
-    return spec.gt is not None and (Path(spec.gt) / "classes.json").is_file()
+    return spec.gt is not None and (Path(spec.gt) / layout.GT_CLASSES_FILE).is_file()
 
 
 def is_done(cfg: TaskConfig, spec: SceneSpec) -> bool:
@@ -316,7 +314,7 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def _has_semantics(data: Path) -> bool:
-    return (Path(data) / "classes.txt").is_file() and (Path(data) / "semantics").is_dir()
+    return (Path(data) / layout.CLASSES_FILE).is_file() and (Path(data) / layout.SEMANTIC_DIR).is_dir()
 
 
 def run_scene(spec: SceneSpec, cfg: TaskConfig, board=None) -> Dict[str, Any]:
@@ -480,46 +478,6 @@ def _check_resources(cfg: TaskConfig, address: str) -> None:
         CONSOLE.print(f"[yellow]cues3d batch: {'; '.join(problems)} now (tasks wait until it has them)")
 
 
-@dataclass
-class Batch:
-    """Train and evaluate many scenes, one Ray task per scene (local machine or Ray cluster); per-scene tables at the end."""
-
-    scenes: Path
-    """Scene list: one prepared scene folder per line, or DATASET:SRC masks=FORMAT:FOLDER lines (docs/batch.md)."""
-    output: Path
-    """Output folder: DIR/<scene>/ per scene, DIR/summary.md|.csv, DIR/batch.json. On a cluster: shared storage."""
-    ns_train_args: tyro.conf.Positional[Tuple[str, ...]] = ()
-    """Extra ns-train arguments for every scene, after `--` (e.g. -- --max-num-iterations 3000)."""
-    method: Literal["cues3d", "cues3d-tiny"] = "cues3d"
-    """ns-train method."""
-    address: str = "local"
-    """Ray: 'local' starts one on this machine for this command; 'auto' joins this node's cluster; 'ray://HEAD:10001' connects to one."""
-    gpus_per_scene: float = 1.0
-    """GPUs each scene's task asks Ray for (0 = train on CPU; 0.5 = two scenes share a GPU)."""
-    cpus_per_scene: float = 1.0
-    """CPU cores each scene's task asks Ray for (also its torch threads)."""
-    max_retries: int = 0
-    """Retries of a scene after a failure a retry may fix (crash, lost node); bad input is not retried."""
-    eval_args: str = ""
-    """Extra arguments for cues3d eval, one quoted string (e.g. --eval-args='--per-class')."""
-    local_cpus: Optional[int] = None
-    """--address local only: CPUs the local Ray instance offers (default: all of this machine's)."""
-    object_store_mb: int = 100
-    """--address local only: Ray object store size in MiB (the tasks pass only small results)."""
-
-    def main(self) -> None:
-        from nerfstudio.utils.rich_utils import CONSOLE
-
-        try:
-            code = run_batch(self, CONSOLE)
-        except BatchError as err:
-            raise SystemExit(f"cues3d batch: {err}") from None
-        except KeyboardInterrupt:  # before the tasks were submitted: nothing is running
-            raise SystemExit(130) from None
-        if code:
-            raise SystemExit(code)
-
-
 def _write_batch_file(cfg: TaskConfig, specs, rows, started: float) -> None:
     out = {"method": cfg.method, "wall_seconds": round(time.time() - started, 2),
            "scenes": [{"scene": s.name, "where": s.where, "log": str(scene_dir(cfg, s) / LOG_FILE),
@@ -532,8 +490,13 @@ def _write_batch_file(cfg: TaskConfig, specs, rows, started: float) -> None:
     tmp.replace(Path(cfg.output) / BATCH_FILE)
 
 
-def run_batch(cmd: Batch, console) -> int:
-    """The driver: submit the scenes not done yet, show the live table, summarize. Returns the exit code."""
+def run_batch(cmd, console) -> int:
+    """The driver: submit the scenes not done yet, show the live table, summarize. Returns the exit code.
+
+    Args:
+        cmd: The batch settings (the fields of :class:`cues3d_ns.cli.batch.Batch`).
+        console: A rich console for the live table and the messages.
+    """
     started = time.time()
     output = Path(cmd.output).resolve()
     extra = list(cmd.ns_train_args)
@@ -582,7 +545,7 @@ def run_batch(cmd: Batch, console) -> int:
     return 1 if failed else 0
 
 
-def _run_on_ray(cmd: Batch, cfg: TaskConfig, specs, todo, rows, console, started: float) -> bool:
+def _run_on_ray(cmd, cfg: TaskConfig, specs, todo, rows, console, started: float) -> bool:
     """Submit one Ray task per scene and follow them; True when interrupted (Ctrl-C)."""
     import ray
     from rich.live import Live

@@ -33,15 +33,13 @@ from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
-import tyro
 
 from cues3d_ns.core import metrics
-from cues3d_ns.io import safe_io
+from cues3d_ns.io import layout, safe_io
 
-EVAL_JSON = "eval.json"
+EVAL_JSON = layout.EVAL_FILE
 """File name of a run's ``cues3d eval`` results (in the run folder, next to config.yml)."""
-SUMMARY_MD = "summary.md"
-SUMMARY_CSV = "summary.csv"
+SUMMARY_MD, SUMMARY_CSV = layout.SUMMARY_MD, layout.SUMMARY_CSV
 AP_MATCHES_KEY = "ap_matches"
 """Key of a 3D section's per-scene GT/prediction overlaps (:func:`ap_matches`), which pooling over scenes needs."""
 AP_KEYS = ("ap", "ap50", "ap25")
@@ -431,26 +429,4 @@ def write_summary(files: Sequence[Path], output: Path, names: Optional[Sequence[
     print_summary(summary, console)
     return summary
 
-
-@dataclass
-class EvalSummary:
-    """Per-scene rows and the mean over scenes of many `cues3d eval` results (the paper's appendix tables), as Markdown + CSV."""
-
-    inputs: tyro.conf.Positional[List[Path]]
-    """eval.json files, run folders, config.yml files, or folders to search for eval.json (e.g. a cues3d batch DIR)."""
-    output: Path = Path(SUMMARY_MD)
-    """Markdown file to write (the CSV goes next to it, same name .csv); a folder means FOLDER/summary.md."""
-    title: str = "Cues3D evaluation summary"
-    """Heading of the Markdown file."""
-
-    def main(self) -> None:
-        from nerfstudio.utils.rich_utils import CONSOLE
-
-        try:
-            files = find_eval_files(self.inputs)
-            write_summary(files, self.output, title=self.title, console=CONSOLE)
-        except SummaryError as err:
-            raise SystemExit(f"cues3d eval-summary: {err}") from None
-        md = self.output if self.output.suffix == ".md" else self.output / SUMMARY_MD
-        CONSOLE.print(f"Wrote {md} and {md.with_suffix('.csv')} ({len(files)} scenes)")
 

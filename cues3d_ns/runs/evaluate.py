@@ -14,7 +14,7 @@ carried onto the GT point cloud, under one or both of two protocols, each option
   authors update them one by one in vertex order, which makes the result depend on that order).
 * ``rendered`` -- stricter and independent of sensor depth: the *training* views' rendered labels are projected
   onto every vertex that is within 5 cm of the radiance field's own rendered depth (occlusion test), majority per
-  vertex, no fill (:func:`cues3d_ns.runs.session.project_labels`).
+  vertex, no fill (:func:`cues3d_ns.runs.render.project_labels`).
 * ``+superpoints`` (paper Tab. 4 "Cues3D + Superpoint"): every superpoint (ScanNet's ``segs.json`` or
   ``cues3d superpoints``) takes the majority instance of its labelled vertices (:mod:`cues3d_ns.core.superpoints`).
 
@@ -49,21 +49,24 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, Iterable, List, Literal, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
 
-from cues3d_ns.io import label_io
 from cues3d_ns.core import metrics
-from cues3d_ns.io import safe_io
+from cues3d_ns.core.geometry import row_majority, to_input_frame, to_model_frame
+from cues3d_ns.io import label_io, layout, safe_io
+
+if TYPE_CHECKING:  # the rendering modules (torch, nerfstudio) load only when a run is evaluated
+    from cues3d_ns.runs.session import RunSession
 
 PROTOCOLS = ("rendered", "sensor-depth")
-DEPTH_DIR = "depth"  # GT/depth/<stem>.png (uint16 millimetres, 0 = invalid) or <stem>.npy (float32 metres)
-DEPTH_INTRINSICS_FILE = "intrinsics.json"  # GT/depth/intrinsics.json: fl_x fl_y cx cy w h of the depth camera
+DEPTH_DIR = layout.GT_DEPTH_DIR
+DEPTH_INTRINSICS_FILE = layout.GT_DEPTH_INTRINSICS_FILE
 DEPTH_PNG_SCALE = 1000.0  # depth PNG units per metre (ScanNet's SensReader and most RGB-D sensors: millimetres)
-CLASSES_FILE = "classes.json"  # GT/classes.json: [{"id", "name", "stuff", "benchmark_id"?}]
-FIGURE_FILE = "eval_frames.png"
+CLASSES_FILE = layout.GT_CLASSES_FILE
+FIGURE_FILE = layout.EVAL_FIGURE_FILE
 # cues3d's configs hold out frames with nerfstudio's eval_mode="fraction", train_split_fraction=0.8 (paper Sec. 4.1)
 TRAIN_SPLIT_FRACTION = 0.8
 
@@ -188,38 +191,6 @@ def backproject_labels(frame: SensorFrame) -> Tuple[np.ndarray, np.ndarray, np.n
     labels = frame.instance[v, u].astype(np.int64)
     conf = frame.confidence[v, u].astype(np.float64) if frame.confidence is not None else np.ones(len(labels))
     return world, labels, conf
-
-
-def row_majority(rows: np.ndarray, labels: np.ndarray, num_rows: int, weights: Optional[np.ndarray] = None):
-    """Per row (0..num_rows-1) the most frequent label among its (row, label) pairs, ties to the smaller label.
-
-    Returns (winner, count, weight_sum, total) per row; rows without pairs get winner -1. 1D keys only (numpy's
-    ``unique(axis=0)`` is two orders of magnitude slower on millions of pairs).
-    """
-    rows = np.asarray(rows, dtype=np.int64)
-    labels = np.asarray(labels, dtype=np.int64)
-    winner = np.full(num_rows, -1, dtype=np.int64)
-    count = np.zeros(num_rows, dtype=np.int64)
-    wsum = np.zeros(num_rows, dtype=np.float64)
-    total = np.bincount(rows, minlength=num_rows)
-    if len(rows) == 0:
-        return winner, count, wsum, total
-    lab_values, lab_c = np.unique(labels, return_inverse=True)
-    lab_c = lab_c.reshape(-1)
-    nl = len(lab_values)
-    keys, inverse, counts = np.unique(rows * nl + lab_c, return_inverse=True, return_counts=True)
-    ws = np.bincount(inverse.reshape(-1), weights=weights, minlength=len(keys)) if weights is not None else None
-    k_row, k_lab = keys // nl, keys % nl
-    # keys are sorted by (row, label): order by row, then count descending, then label ascending
-    order = np.lexsort((k_lab, -counts, k_row))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = k_row[order[1:]] != k_row[order[:-1]]
-    win = order[first]
-    winner[k_row[win]] = lab_values[k_lab[win]]
-    count[k_row[win]] = counts[win]
-    if ws is not None:
-        wsum[k_row[win]] = ws[win]
-    return winner, count, wsum, total
 
 
 def fill_unlabelled(points: np.ndarray, labels: np.ndarray, radius: float, tree=None) -> Tuple[np.ndarray, int]:
@@ -492,7 +463,7 @@ def protocol_rows(gt_labels: np.ndarray, protocol: str, instance: np.ndarray, co
     return rows
 
 
-PREDICTIONS_DIR = "eval_3d"  # beside eval.json: <section>.npz per 3D row
+PREDICTIONS_DIR = layout.EVAL_PREDICTIONS_DIR
 
 
 def save_prediction_arrays(folder: Path, arrays: Dict[str, Dict]) -> Dict[str, str]:
@@ -566,7 +537,7 @@ def _frames_from_maps(predictions: Path, data: Path, stems_wanted: Optional[Sequ
     predictions = Path(predictions)
     inst_dir = predictions / "instance" if (predictions / "instance").is_dir() else predictions
     sem_dir = predictions / "semantic"
-    transforms = Path(data) / "transforms.json" if Path(data).is_dir() else Path(data)
+    transforms = Path(data) / layout.TRANSFORMS_FILE if Path(data).is_dir() else Path(data)
     if not transforms.is_file():
         raise label_io.LabelDataError(f"{transforms}: missing (the scene's cameras are needed with --predictions)")
     meta = json.loads(transforms.read_text())
@@ -599,13 +570,13 @@ def _frames_from_maps(predictions: Path, data: Path, stems_wanted: Optional[Sequ
 
 
 def _frames_from_pipeline(pipeline, min_accumulation: float, inst_class: Optional[np.ndarray],
-                          keep_rgb: Sequence[int]) -> List[_Frame]:
-    from cues3d_ns.runs.session import dataparser_frame, render_frames, to_input_frame
+                          keep_rgb: Sequence[int], cache: Optional[Dict] = None) -> List[_Frame]:
+    from cues3d_ns.runs.render import dataparser_frame, render_frames
 
     transform, scale = dataparser_frame(pipeline)
     cameras = pipeline.datamanager.eval_dataset.cameras
     out = []
-    for k, fr in enumerate(render_frames(pipeline, "test", min_accumulation, description="Evaluating")):
+    for k, fr in enumerate(render_frames(pipeline, "test", min_accumulation, description="Evaluating", cache=cache)):
         cam = cameras[fr.index:fr.index + 1]
         c2w_model = cam.camera_to_worlds[0].cpu().numpy().astype(np.float64)
         c2w = np.eye(4)
@@ -637,12 +608,63 @@ def _sensor_frames(frames: Sequence[_Frame], gt: Path, units_per_metre: float) -
         yield SensorFrame(fr.stem, fr.instance, depth, fr.c2w, fr.intrinsics, d_intr, fr.confidence)
 
 
-def evaluate_run(cmd, pipeline=None) -> Dict:
-    """Run ``cues3d eval`` (``cmd`` is :class:`cues3d_ns.cli.Eval`); returns and writes the results dict."""
+@dataclass
+class EvalSettings:
+    """What ``cues3d eval`` scores and how (plain settings; the command is ``cues3d_ns.cli.main.Eval``)."""
+
+    gt: Path
+    """GT folder: instance/<stem>.png, semantic/<stem>.png, classes.json (+ points.ply, points_labels.txt for 3D, depth/ for sensor-depth)."""
+    load_config: Optional[Path] = None
+    """The run's config.yml (or give --predictions instead)."""
+    predictions: Optional[Path] = None
+    """Score label maps instead of a run: DIR/instance/<stem>.png [+ DIR/semantic/<stem>.png] of the held-out frames (cues3d render-labels layout); 3D with --protocol sensor-depth."""
+    data: Optional[Path] = None
+    """With --predictions: the scene folder whose transforms.json has the frames' cameras (default: the parent of --gt)."""
+    held_out_only: bool = False
+    """With --predictions: score only the frames a run holds out (nerfstudio's 80/20 equal-interval split), e.g. --predictions SCENE/gt for the protocol's ceiling."""
+    protocol: Tuple[Literal["rendered", "sensor-depth"], ...] = ("rendered",)
+    """3D protocol(s): rendered = training views, rendered depth, 5 cm visibility, no fill; sensor-depth = the authors' (held-out frames, GT/depth, nearest vertex within 5 cm, 10 cm majority fill). Both may be given."""
+    superpoints: Optional[Path] = None
+    """Per-vertex superpoints of the evaluated points (ScanNet *_vh_clean_2.0.010000.segs.json, `cues3d superpoints` output, or one id per line): adds a '+superpoints' row per protocol (paper Tab. 4 'Cues3D + Superpoint')."""
+    points: Optional[Path] = None
+    """Point cloud for 3D evaluation (default: GT/points.ply)."""
+    gt_labels: Optional[Path] = None
+    """Per-vertex GT in the ScanNet encoding class*1000+instance (default: GT/points_labels.txt)."""
+    output: Optional[Path] = None
+    """JSON file for the results (default: RUN/eval.json, or DIR/eval.json with --predictions); the frame figure goes beside it."""
+    per_class: bool = False
+    """Also report per-class 3D AP (semantic instance segmentation), per protocol, in the JSON and as a table."""
+    constant_confidence: bool = False
+    """3D AP with confidence 1 for every instance, as the authors' eval/eval.py (AP becomes R*(1+P)/2); default: real scores."""
+    pq_pred_void: Literal["class", "void"] = "class"
+    """PQ^scene: predicted class 0 is a stuff class of its own (class, Panoptic Lifting's scorer) or no prediction (void)."""
+    depth_tolerance: float = 0.05
+    """rendered protocol: visibility test (metres) when projecting labels onto the points."""
+    match_radius: float = 0.05
+    """sensor-depth protocol: a back-projected pixel votes for the nearest vertex within this distance (metres)."""
+    fill_radius: float = 0.1
+    """sensor-depth protocol: unlabelled vertices take the majority label within this distance (metres)."""
+    metres_per_unit: Optional[float] = None
+    """Metres per unit of the poses and points (default: the run's setting; 1 with --predictions)."""
+    min_accumulation: float = 0.5
+    """Pixels with less rendered opacity carry no label (no surface there)."""
+    figure_frames: int = 12
+    """Held-out frames shown in eval_frames.png (GT | rgb | instances | panoptic per row); 0 = no figure."""
+
+
+def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dict:
+    """Score a run (or label maps) against GT; returns the results dict and writes it (``eval.json``).
+
+    Args:
+        cmd: What to score and how.
+        session: A run already loaded (with its render cache) instead of loading ``cmd.load_config``.
+    """
     from nerfstudio.utils.rich_utils import CONSOLE
 
-    from cues3d_ns.io.export import read_ply
-    from cues3d_ns.core.superpoints import read_superpoints
+    from cues3d_ns.io.ply import read_ply
+    from cues3d_ns.io.superpoints import read_superpoints
+    from cues3d_ns.runs.render import dataparser_frame, project_labels
+    from cues3d_ns.runs.session import RunSession, run_dir_of
 
     gt = Path(cmd.gt)
     classes = read_gt_classes(gt)
@@ -674,14 +696,14 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
             inst_class = majority_classes([f.instance for f in frames], [f.semantic for f in frames])
         out_dir = Path(cmd.output).parent if cmd.output else Path(cmd.predictions)
         if not cmd.output:  # e.g. --predictions SCENE/gt: never write results into the scene's ground truth
-            safe_io.refuse_scene_inputs(out_dir / "eval.json", "--output elsewhere")
+            safe_io.refuse_scene_inputs(out_dir / layout.EVAL_FILE, "--output elsewhere")
     else:
-        from cues3d_ns.runs.session import load_pipeline, run_dir_of
-
-        if pipeline is None:
-            _, pipeline, step = load_pipeline(cmd.load_config, test_mode="test")
-        else:
-            step = int(pipeline.model.step) if hasattr(pipeline.model, "step") else -1
+        if session is None:
+            session = RunSession(cmd.load_config, test_mode="test")
+            step = session.step
+        else:  # as before sessions: a run loaded by the caller reports the model's step (-1: none recorded)
+            step = int(session.pipeline.model.step) if hasattr(session.pipeline.model, "step") else -1
+        pipeline, cache = session.pipeline, session.render_cache
         results = {"step": step, "config": str(cmd.load_config), "gt": str(gt)}
         sem_state = pipeline.model.semantics
         inst_class_arr = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else None
@@ -690,20 +712,20 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
         mpu = getattr(cmd, "metres_per_unit", None) or float(getattr(pipeline.config, "metres_per_unit", 1.0))
         units_per_metre = 1.0 / float(mpu)
         test_stems = [Path(p).stem for p in pipeline.datamanager.eval_dataset._dataparser_outputs.image_filenames]
-        has_2d_gt = all((gt / "instance" / f"{s}.png").is_file() for s in test_stems)
+        has_2d_gt = all((gt / layout.GT_INSTANCE_DIR / f"{s}.png").is_file() for s in test_stems)
         need = has_2d_gt or "sensor-depth" in protocols
         keep_rgb = figure_indices(len(test_stems), figure_frames)
-        frames = _frames_from_pipeline(pipeline, cmd.min_accumulation, inst_class_arr, keep_rgb) if need else []
+        frames = _frames_from_pipeline(pipeline, cmd.min_accumulation, inst_class_arr, keep_rgb, cache) if need else []
         out_dir = Path(cmd.output).parent if cmd.output else run_dir_of(cmd.load_config)
 
     # ------------------------------------------------------------------ 2D on the held-out frames
     stems = [f.stem for f in frames]
-    has_2d = bool(frames) and all((gt / "instance" / f"{s}.png").is_file() and (gt / "semantic" / f"{s}.png").is_file()
+    has_2d = bool(frames) and all((gt / layout.GT_INSTANCE_DIR / f"{s}.png").is_file() and (gt / layout.GT_SEMANTIC_DIR / f"{s}.png").is_file()
                                   for s in stems)
     gt_inst, gt_sem = [], []
     if has_2d:
         for fr in frames:
-            gi, gs = gt / "instance" / f"{fr.stem}.png", gt / "semantic" / f"{fr.stem}.png"
+            gi, gs = gt / layout.GT_INSTANCE_DIR / f"{fr.stem}.png", gt / layout.GT_SEMANTIC_DIR / f"{fr.stem}.png"
             h, w = fr.instance.shape
             gt_inst.append(label_io.fit_to_camera(label_io.read_label_map(gi, "GT instance map"), h, w, gi).astype(np.int64))
             gt_sem.append(label_io.fit_to_camera(label_io.read_label_map(gs, "GT semantic map"), h, w, gs).astype(np.int64))
@@ -747,8 +769,8 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
                                                               read_gt_instance_names(gt))
 
     # ------------------------------------------------------------------ 3D on the GT point cloud
-    points = Path(cmd.points) if cmd.points else gt / "points.ply"
-    labels_path = Path(cmd.gt_labels) if cmd.gt_labels else gt / "points_labels.txt"
+    points = Path(cmd.points) if cmd.points else gt / layout.GT_POINTS_FILE
+    labels_path = Path(cmd.gt_labels) if cmd.gt_labels else gt / layout.GT_POINT_LABELS_FILE
     if points.is_file() and labels_path.is_file():
         v = read_ply(points)
         xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
@@ -759,10 +781,9 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
         arrays: Dict[str, Dict] = {}
         constant = bool(getattr(cmd, "constant_confidence", False))
         if "rendered" in protocols:
-            from cues3d_ns.runs.session import dataparser_frame, project_labels, to_model_frame
-
             transform, scale = dataparser_frame(pipeline)
-            proj = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance, cmd.min_accumulation)
+            proj = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance, cmd.min_accumulation,
+                                  cache=cache)
             extra = {"points_seen": int((proj["views"] > 0).sum())}
             results.update(protocol_rows(gt_labels, "rendered", proj["instance"], proj["confidence"], proj["instance"] > 0,
                                          classes, inst_class, sp, cmd.per_class, extra, arrays=arrays,
@@ -793,9 +814,8 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
 
     # ------------------------------------------------------------------ grouping (phase 2)
     if not from_maps:
-        from cues3d_ns.runs.session import run_dir_of
 
-        summary = run_dir_of(cmd.load_config) / "phase2_summary.json"
+        summary = run_dir_of(cmd.load_config) / layout.PHASE2_SUMMARY_FILE
         if summary.is_file():
             grouping = json.loads(summary.read_text()).get("grouping")
             if grouping:
@@ -813,7 +833,7 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
         results["figure"] = str(fig_path)
 
     results = _clean(results)
-    out = Path(cmd.output) if cmd.output else out_dir / "eval.json"
+    out = Path(cmd.output) if cmd.output else out_dir / layout.EVAL_FILE
     out.parent.mkdir(parents=True, exist_ok=True)
     safe_io.write_text(out, json.dumps(results, indent=2), "evaluation results")
     print_table(results)
@@ -829,8 +849,9 @@ def _row_label(section: str, row: Dict) -> str:
 
 
 def print_table(results: Dict) -> None:
-    from nerfstudio.utils.rich_utils import CONSOLE
     from rich.table import Table
+
+    from nerfstudio.utils.rich_utils import CONSOLE
 
     table = Table(title="Cues3D evaluation")
     table.add_column("metric")
@@ -875,8 +896,9 @@ def _pct(v) -> str:
 
 def print_small_object_tables(results: Dict) -> None:
     """The per-class 2D table (voted vs input IoU, GT pixels) and the instance recall by size, when present."""
-    from nerfstudio.utils.rich_utils import CONSOLE
     from rich.table import Table
+
+    from nerfstudio.utils.rich_utils import CONSOLE
 
     row = results.get(PER_CLASS_2D)
     if isinstance(row, dict) and isinstance(row.get("per_class"), dict):

@@ -6,7 +6,6 @@ import time
 import numpy as np
 import pytest
 
-from cues3d_ns.core import semantics
 from cues3d_ns.core.palette import instance_palette
 from cues3d_ns.core.semantics import (
     DEFAULT_STUFF,
@@ -14,15 +13,15 @@ from cues3d_ns.core.semantics import (
     colorize_semantic,
     instance_class_confidence,
     instance_classes,
-    load_votes,
     panoptic_map,
     panoptic_segment_ids,
-    save_votes,
     semantic_map,
     semantic_palette,
     stuff_class_ids,
     voting_matrix,
 )
+from cues3d_ns.io import votes
+from cues3d_ns.io.votes import load_votes, save_votes
 
 NAMES = ["unlabeled", "wall", "floor", "chair", "sofa", "table"]
 WALL, FLOOR, CHAIR, SOFA, TABLE = 1, 2, 3, 4, 5
@@ -180,4 +179,4 @@ def test_save_load_roundtrip(tmp_path):
 
 def test_class_names_reader_is_label_io(tmp_path):
     (tmp_path / "classes.txt").write_text("\n".join(NAMES) + "\n\n")
-    assert semantics.load_class_names(tmp_path / "classes.txt") == NAMES
+    assert votes.load_class_names(tmp_path / "classes.txt") == NAMES

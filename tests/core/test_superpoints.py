@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from cues3d_ns.core import superpoints as sp
+from cues3d_ns.io import superpoints as sp_io
 
 
 def grid(nu: int, nv: int, fold_at=None, step: float = 0.1, convex: bool = False):
@@ -73,25 +74,25 @@ def test_small_segments_merge_into_a_neighbour():
 
 def test_mesh_files_roundtrip_and_errors(tmp_path):
     xyz, tri = grid(4, 3)
-    sp.write_mesh(tmp_path / "m.ply", xyz, tri, np.full((len(xyz), 3), 7, np.uint8))
-    x2, t2 = sp.read_mesh(tmp_path / "m.ply")
+    sp_io.write_mesh(tmp_path / "m.ply", xyz, tri, np.full((len(xyz), 3), 7, np.uint8))
+    x2, t2 = sp_io.read_mesh(tmp_path / "m.ply")
     np.testing.assert_allclose(x2, xyz)
     np.testing.assert_array_equal(t2, tri)
     (tmp_path / "a.ply").write_text(
         "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
         "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
-    x3, t3 = sp.read_mesh(tmp_path / "a.ply")
+    x3, t3 = sp_io.read_mesh(tmp_path / "a.ply")
     assert t3.tolist() == [[0, 1, 2]] and x3.shape == (3, 3)
-    from cues3d_ns.io.export import write_ply
+    from cues3d_ns.io.ply import write_ply
 
     write_ply(tmp_path / "pts.ply", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})
-    with pytest.raises(sp.SuperpointError, match=r"pts\.ply: the PLY has no faces"):
-        sp.read_mesh(tmp_path / "pts.ply")
+    with pytest.raises(sp_io.SuperpointError, match=r"pts\.ply: the PLY has no faces"):
+        sp_io.read_mesh(tmp_path / "pts.ply")
     (tmp_path / "q.ply").write_text(
         "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
         "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n1 1 0\n4 0 1 3 2\n")
-    with pytest.raises(sp.SuperpointError, match="triangles"):
-        sp.read_mesh(tmp_path / "q.ply")
+    with pytest.raises(sp_io.SuperpointError, match="triangles"):
+        sp_io.read_mesh(tmp_path / "q.ply")
 
 
 def test_segs_json_has_scannets_layout(tmp_path):
@@ -101,21 +102,21 @@ def test_segs_json_has_scannets_layout(tmp_path):
                                               "maxPoints": "30000", "thinThresh": "0.05", "flatThresh": "0.001",
                                               "minLength": "0.02", "maxLength": "1"},
                                    "sceneId": "scene0000_00", "segIndices": [5, 5, 9, 9, 9, 12]}))
-    assert sp.read_superpoints(scannet).tolist() == [5, 5, 9, 9, 9, 12]
+    assert sp_io.read_superpoints(scannet).tolist() == [5, 5, 9, 9, 9, 12]
     ours = tmp_path / "ours.segs.json"
-    sp.write_segs_json(ours, np.array([3, 3, 7]), "synth0")
+    sp_io.write_segs_json(ours, np.array([3, 3, 7]), "synth0")
     mine, theirs = json.loads(ours.read_text()), json.loads(scannet.read_text())
     assert set(mine) == set(theirs) == {"params", "sceneId", "segIndices"}
     assert {"kThresh", "segMinVerts"} <= set(mine["params"])
     assert mine["sceneId"] == "synth0" and mine["segIndices"] == [3, 3, 7]
-    assert sp.read_superpoints(ours, 3).tolist() == [3, 3, 7]
+    assert sp_io.read_superpoints(ours, 3).tolist() == [3, 3, 7]
     (tmp_path / "ids.txt").write_text("1\n1\n2\n")
-    assert sp.read_superpoints(tmp_path / "ids.txt").tolist() == [1, 1, 2]
-    with pytest.raises(sp.SuperpointError, match=r"ids\.txt: 3 superpoint ids for 4 evaluated points"):
-        sp.read_superpoints(tmp_path / "ids.txt", 4)
+    assert sp_io.read_superpoints(tmp_path / "ids.txt").tolist() == [1, 1, 2]
+    with pytest.raises(sp_io.SuperpointError, match=r"ids\.txt: 3 superpoint ids for 4 evaluated points"):
+        sp_io.read_superpoints(tmp_path / "ids.txt", 4)
     (tmp_path / "bad.json").write_text("{}")
-    with pytest.raises(sp.SuperpointError, match="segIndices"):
-        sp.read_superpoints(tmp_path / "bad.json")
+    with pytest.raises(sp_io.SuperpointError, match="segIndices"):
+        sp_io.read_superpoints(tmp_path / "bad.json")
 
 
 def test_pool_labels_takes_the_majority_of_labelled_vertices():
@@ -126,18 +127,18 @@ def test_pool_labels_takes_the_majority_of_labelled_vertices():
 
 
 def test_synth_mesh_shares_the_evaluated_vertices_and_its_superpoints_are_pure(tmp_path):
-    from cues3d_ns.io.export import ply_points
     from cues3d_ns.data.synth import generate_scene
+    from cues3d_ns.io.ply import ply_points
 
     scene = tmp_path / "s"
     generate_scene(scene, frames=2, width=32, height=24, progress=False)
-    xyz, tri = sp.read_mesh(scene / "gt" / "mesh.ply")
+    xyz, tri = sp_io.read_mesh(scene / "gt" / "mesh.ply")
     np.testing.assert_array_equal(xyz, ply_points(scene / "gt" / "points.ply").astype(np.float32))
     assert len(tri) > len(xyz)  # ~2 triangles per vertex on the box faces
     from cues3d_ns.cli import Superpoints
 
     Superpoints(mesh=scene / "gt" / "mesh.ply", output=tmp_path / "segs.json").main()
-    seg = sp.read_superpoints(tmp_path / "segs.json", len(xyz))
+    seg = sp_io.read_superpoints(tmp_path / "segs.json", len(xyz))
     inst = np.loadtxt(scene / "gt" / "points_labels.txt", dtype=np.int64) % 1000
     _, s = np.unique(seg, return_inverse=True)
     impure = sum(len(np.unique(inst[s == k])) > 1 for k in range(s.max() + 1))

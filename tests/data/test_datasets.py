@@ -9,15 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
+from cues3d_ns.data.convert import DatasetError, convert_replica, convert_scannet, convert_scannetpp
 from cues3d_ns.data.convert import common as ds
-from cues3d_ns.data.convert.common import (
-    DatasetError,
-    convert_replica,
-    convert_scannet,
-    convert_scannetpp,
-    read_ply_vertices,
-    write_ply_points,
-)
+from cues3d_ns.io.ply import read_ply_vertices, write_ply_points
 
 GL = np.diag([1.0, -1.0, -1.0, 1.0])
 

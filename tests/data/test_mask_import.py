@@ -311,8 +311,8 @@ def test_sam_device_default_and_missing_extra(scene, tmp_path, monkeypatch):
 
     import torch
 
-    from cues3d_ns.data import masks
     from cues3d_ns.core.extras import MissingExtraError
+    from cues3d_ns.data import masks as mask_import
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert mask_import.default_device() == "cuda"

@@ -18,9 +18,10 @@ import cv2
 import numpy as np
 import pytest
 
-import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
-from cues3d_ns.data.convert.common import DatasetError, convert_scannet
+from cues3d_ns.data.convert import DatasetError, convert_scannet
 from cues3d_ns.data.sens import SensError, SensFile, SensHeader, write_sens
+
+import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
 
 EXPORT = ("color", "depth", "pose", "intrinsic")
 

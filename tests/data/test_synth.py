@@ -7,8 +7,16 @@ import cv2
 import numpy as np
 import pytest
 
-from cues3d_ns.data.synth import (BASIC_CLASSES, CLASSES, SMALL_CLASSES, SegmenterNoise, build_scene, camera_poses,
-                              generate_scene, simulate_segmenter)
+from cues3d_ns.data.synth import (
+    BASIC_CLASSES,
+    CLASSES,
+    SMALL_CLASSES,
+    SegmenterNoise,
+    build_scene,
+    camera_poses,
+    generate_scene,
+    simulate_segmenter,
+)
 
 FRAMES, W, H = 8, 64, 48
 
@@ -367,7 +375,7 @@ def test_small_things_have_gt_in_every_map(tabletop_dir):
 
     v_ = _read_ply(d / "gt" / "points.ply")
     xyz = np.stack([v_["x"], v_["y"], v_["z"]], 1).astype(np.float64)
-    from cues3d_ns.core.superpoints import read_mesh
+    from cues3d_ns.io.superpoints import read_mesh
 
     mxyz, tri = read_mesh(d / "gt" / "mesh.ply")
     np.testing.assert_array_equal(mxyz, xyz.astype(np.float32))

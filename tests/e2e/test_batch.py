@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -19,12 +17,15 @@ import cv2
 import numpy as np
 import pytest
 
-import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
 from cues3d_ns.runs.batch import BatchError, parse_scene_list
 
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200", "OMP_NUM_THREADS": "1"}
-# A couple of dozen cues3d-tiny steps through the phase switch (like tests/test_integration.py's 8-step runs).
+import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
+from conftest import BIN
+from conftest import ENV as SHARED_ENV
+from conftest import run as shared_run
+
+ENV = {**SHARED_ENV, "OMP_NUM_THREADS": "1"}
+# A couple of dozen cues3d-tiny steps through the phase switch (like tests/e2e/test_integration.py's 8-step runs).
 TRAIN_ARGS = ["--max-num-iterations", "24", "--pipeline.phase-switch-step", "12", "--steps-per-save", "1000",
               "--steps-per-eval-batch", "1000", "--steps-per-eval-image", "1000",
               "--pipeline.datamanager.train-num-rays-per-batch", "256", "--pipeline.min-accumulation", "0.0"]
@@ -38,7 +39,7 @@ def batch_cmd(scenes: Path, out: Path, train_args=TRAIN_ARGS):
 
 
 def run(cmd, timeout=600):
-    return subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout)
+    return shared_run(cmd, timeout=timeout, env=ENV)
 
 
 @pytest.fixture(scope="module")

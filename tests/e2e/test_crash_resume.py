@@ -31,9 +31,12 @@ import torch
 import cues3d_ns  # noqa: F401  (registers numpy scalars for torch.load(weights_only=True))
 from cues3d_ns.io import safe_io
 
-BIN = Path(sys.executable).parent
+from conftest import BIN
+from conftest import ENV as SHARED_ENV
+from conftest import run as shared_run
+
 # One thread: bit-identical CPU training in every process (and the cores stay free for others).
-ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200", "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+ENV = {**SHARED_ENV, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 
 
 def _train_args():
@@ -80,7 +83,7 @@ entrypoint()
 
 
 def run(cmd, env=None, timeout=600):
-    return subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=env or ENV, timeout=timeout)
+    return shared_run(cmd, timeout=timeout, env=env or ENV)
 
 
 def ns_train(scene, runs, timestamp, *extra):

@@ -5,7 +5,6 @@ Runs the real nerfstudio command-line tools in subprocesses, exactly as a user w
 
 import gzip
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -18,8 +17,8 @@ import numpy as np
 import pytest
 import torch
 
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200"}
+from conftest import BIN, ENV
+from conftest import run as shared_run
 
 # 8 iterations: phase 1 for steps 0-4, phase 2 before step 5, phase 3 for 5-7; checkpoints every 4 steps.
 TRAIN_ARGS = [
@@ -50,17 +49,12 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def run(cmd, timeout=600, check=True):
-    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{cmd[0]} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return proc
+    return shared_run(cmd, timeout=timeout, check=check)
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    out = tmp_path_factory.mktemp("scene")
-    run([BIN / "cues3d", "synth", "--output", out, "--frames", "12", "--width", "64", "--height", "48"])
-    return out
+def scene(tiny_scene):
+    return tiny_scene
 
 
 @pytest.fixture(scope="module")
@@ -320,7 +314,7 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     assert m.dtype == np.uint16 and m.shape == (48, 64)
     assert len(list((labels / "semantic").glob("*.png"))) == 2 and len(list((labels / "instance_color").glob("*.png"))) == 2
 
-    from cues3d_ns.io.export import read_ply
+    from cues3d_ns.io.ply import read_ply
 
     fused = tmp_path / "fused.ply"
     # --crop-margin -1: an 8-step model's surfaces are mostly floaters outside the camera box.
@@ -328,7 +322,7 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
          "--crop-margin", "-1", "--min-accumulation", "0.0"])
     v = read_ply(fused)
     assert {"x", "y", "z", "red", "instance", "semantic"} <= set(v) and len(v["x"]) > 100
-    assert np.isfinite(np.stack([v["x"], v["y"], v["z"]], 1)).all()  # frame round trip: tests/test_export.py
+    assert np.isfinite(np.stack([v["x"], v["y"], v["z"]], 1)).all()  # frame round trip: tests/io/test_export.py
     from cues3d_ns.core.palette import colorize_ids
 
     assert np.array_equal(np.stack([v["red"], v["green"], v["blue"]], 1), colorize_ids(v["instance"], 200))

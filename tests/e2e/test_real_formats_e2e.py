@@ -4,7 +4,7 @@ the phase switch) → ``cues3d eval``.
 
 The raw fixtures are a 12-frame ``cues3d synth`` room re-written in each dataset's on-disk format
 (``tests/real_format_writers.py``): ScanNet v2 (the raw ``.sens`` stream, read without SensReader's export, label
-zips, scan mesh + aggregation + segments, label TSV; tests/test_sens.py checks the export gives the same), Replica (Semantic-NeRF renderings + info_semantic.json) and ScanNet++ (fisheye DSLR with
+zips, scan mesh + aggregation + segments, label TSV; tests/data/test_sens.py checks the export gives the same), Replica (Semantic-NeRF renderings + info_semantic.json) and ScanNet++ (fisheye DSLR with
 its nerfstudio transforms.json, mesh_aligned_0.05.ply + segments + segments_anno). Because the room is known
 exactly, the converted cameras must reproduce the synth cameras (OpenCV ↔ OpenGL round trip, intrinsics through
 the resize, fisheye undistortion), and the converted GT must be the synth GT in the dataset's label set.
@@ -18,21 +18,19 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
 from cues3d_ns.data.convert.common import SCANNET20_NAMES
 
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "PYTHONWARNINGS": "ignore", "COLUMNS": "200"}
+import real_format_writers as rfw  # tests/ is on pytest's pythonpath (pyproject.toml)
+from conftest import BIN
+from conftest import run as shared_run
+
 SIZE = ("--width", "64", "--height", "48")
 FORMATS = ["scannet", "replica", "scannetpp"]
 FRONT_END = {"scannet": "cropformer", "replica": "sam", "scannetpp": "png"}
@@ -40,9 +38,7 @@ MIN_AREA_PX = 0.001 * 64 * 48  # cues3d masks import's default --min-area-frac a
 
 
 def run(cmd, timeout=600):
-    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout)
-    if proc.returncode != 0:
-        raise AssertionError(f"{cmd[0]} {cmd[1]} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    proc = shared_run(cmd, timeout=timeout, check=True)
     return proc.stdout + proc.stderr
 
 
@@ -249,7 +245,7 @@ def test_convert_writes_gt_in_the_dataset_label_set(converted, synth):
     if fmt == "replica":
         assert not (dst / "gt" / "points.ply").exists()
         return
-    from cues3d_ns.io.export import read_ply
+    from cues3d_ns.io.ply import read_ply
 
     v = read_ply(dst / "gt" / "points.ply")
     np.testing.assert_allclose(np.stack([v["x"], v["y"], v["z"]], 1), synth.xyz)
@@ -399,8 +395,9 @@ def test_documented_commands_parse():
     """Each documented command parses with the real CLIs (flags exist, values have the right types)."""
     import tyro
 
-    from cues3d_ns.cli import Commands
     from nerfstudio.configs.method_configs import AnnotatedBaseConfigUnion
+
+    from cues3d_ns.cli import Commands
 
     commands = _documented_commands()
     seen = {words[0] if words[0] == "ns-train" else " ".join(words[:2]) for _, words in commands}

@@ -5,8 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cues3d_ns.core.geometry import instance_scores, to_input_frame, to_model_frame, visible_pixels, voxel_majority
 from cues3d_ns.io import export as ex
-from cues3d_ns.runs.session import instance_scores, to_input_frame, to_model_frame, visible_pixels, voxel_majority
+from cues3d_ns.io.ply import read_ply
 
 
 def test_ply_roundtrip_with_labels(tmp_path):
@@ -16,7 +17,7 @@ def test_ply_roundtrip_with_labels(tmp_path):
     inst = rng.integers(0, 5, 50)
     sem = rng.integers(0, 3, 50)
     ex.write_labelled_points(tmp_path / "a.ply", xyz, rgb, inst, sem)
-    v = ex.read_ply(tmp_path / "a.ply")
+    v = read_ply(tmp_path / "a.ply")
     assert np.allclose(np.stack([v["x"], v["y"], v["z"]], 1), xyz, atol=1e-6)
     assert np.array_equal(v["instance"], inst) and np.array_equal(v["semantic"], sem)
     assert np.array_equal(v["red"], np.round(rgb[:, 0] * 255).astype(np.uint8))
@@ -31,7 +32,7 @@ def test_read_ascii_ply(tmp_path):
         "property uchar red\nproperty uchar green\nproperty uchar blue\nelement face 1\n"
         "property list uchar int vertex_indices\nend_header\n0 1 2 10 20 30\n3 4 5 40 50 60\n3 0 1 1\n"
     )
-    v = ex.read_ply(tmp_path / "m.ply")
+    v = read_ply(tmp_path / "m.ply")
     assert v["x"].tolist() == [0, 3] and v["blue"].tolist() == [30, 60]
 
 

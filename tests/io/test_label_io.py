@@ -110,7 +110,7 @@ def test_label_store_lookup_and_checkpoint_roundtrip():
 
 
 def test_semantic_state_loads_into_an_empty_model():
-    from cues3d_ns.method.semantic_state import SemanticState
+    from cues3d_ns.method.state import SemanticState
 
     a = SemanticState(10)
     a.set(np.arange(10) % 3, np.linspace(0, 1, 10), ["unlabeled", "wall", "chair"], np.eye(3), [1])

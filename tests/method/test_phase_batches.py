@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from cues3d_ns.method.datamanager import sample_labelled_pixels
 from cues3d_ns.core.mask_extraction import drop_small_pieces, erode_masks, resize_labels, usable_depth
+from cues3d_ns.method.datamanager import sample_labelled_pixels
 
 
 # ---------------------------------------------------------------------- instance rays of one image

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cues3d_ns.runs import evaluate as ev
 from cues3d_ns.io.label_io import LabelDataError
+from cues3d_ns.runs import evaluate as ev
 
 CLASSES = [{"id": 0, "name": "unlabeled", "stuff": False}, {"id": 1, "name": "wall", "stuff": True},
            {"id": 5, "name": "chair", "stuff": False}, {"id": 6, "name": "table", "stuff": False}]
@@ -169,7 +169,8 @@ def _eval(**kw):
 def test_perfect_maps_score_on_the_projected_vertices(synth_scene, tmp_path):
     """GT instance maps as the held-out renders: AP >= 0.90 on the vertices the projection labels. This checks
     poses, intrinsics, depth units (mm) and pixel centres end to end; the fill and superpoints rows come along."""
-    from cues3d_ns.core.superpoints import read_mesh, segment_mesh, write_segs_json
+    from cues3d_ns.core.superpoints import segment_mesh
+    from cues3d_ns.io.superpoints import read_mesh, write_segs_json
 
     preds = _perfect_maps(synth_scene, tmp_path / "preds")
     xyz, tri = read_mesh(synth_scene / "gt" / "mesh.ply")
@@ -208,7 +209,7 @@ def _vote_agreement(scene: Path, gt: Path, max_median_distance: float = 0.02) ->
     """Fraction of the back-projected pixels (perfect maps) that land on a GT vertex of their own instance."""
     from scipy.spatial import cKDTree
 
-    from cues3d_ns.io.export import ply_points
+    from cues3d_ns.io.ply import ply_points
 
     xyz = ply_points(scene / "gt" / "points.ply")
     inst = np.loadtxt(scene / "gt" / "points_labels.txt", dtype=np.int64) % 1000
@@ -264,6 +265,7 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
     from types import SimpleNamespace
 
     import torch
+
     from nerfstudio.cameras.cameras import Cameras
 
     meta = json.loads((synth_scene / "transforms.json").read_text())

@@ -13,8 +13,17 @@ import numpy as np
 import pytest
 
 from cues3d_ns.core import metrics
-from cues3d_ns.runs.eval_summary import (AP_MATCHES_KEY, SummaryError, ap_matches, find_eval_files, pooled_ap,
-                                    summarize, to_csv, to_markdown, write_summary)
+from cues3d_ns.runs.eval_summary import (
+    AP_MATCHES_KEY,
+    SummaryError,
+    ap_matches,
+    find_eval_files,
+    pooled_ap,
+    summarize,
+    to_csv,
+    to_markdown,
+    write_summary,
+)
 
 BIN = Path(sys.executable).parent
 

@@ -1,0 +1,108 @@
+"""Pure geometry on points and label arrays (numpy only): frames of reference, visibility in a pinhole view, voxel
+and row majorities, per-instance scores.
+
+Coordinates: the model works in nerfstudio's normalised frame ``p_model = s · (R p + t)`` (``dataparser_transform``
+= [R | t], ``dataparser_scale`` = s); everything written for users is in the input data's frame and units.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import numpy as np
+
+
+def to_input_frame(points_model: np.ndarray, transform: np.ndarray, scale: float) -> np.ndarray:
+    """Model frame → the input data's frame and units: ``p = Rᵀ (p_model / s − t)``."""
+    r, t = transform[:3, :3], transform[:3, 3]
+    return (points_model.astype(np.float64) / scale - t) @ r
+
+
+def to_model_frame(points: np.ndarray, transform: np.ndarray, scale: float) -> np.ndarray:
+    """Input frame → model frame: ``p_model = s · (R p + t)``."""
+    r, t = transform[:3, :3], transform[:3, 3]
+    return scale * (points.astype(np.float64) @ r.T + t)
+
+
+def voxel_majority(points: np.ndarray, labels: np.ndarray, voxel_size: float, *extra: np.ndarray):
+    """Voxel-downsample points, keeping per voxel the mean position, the majority label and mean extras."""
+    keys = np.floor(points / voxel_size).astype(np.int64)
+    _, vox = np.unique(keys, axis=0, return_inverse=True)
+    vox = vox.ravel()
+    nvox = int(vox.max()) + 1 if len(vox) else 0
+    counts = np.bincount(vox, minlength=nvox).astype(np.float64)
+    mean = np.stack([np.bincount(vox, weights=points[:, k], minlength=nvox) for k in range(3)], 1) / counts[:, None]
+    lab_ids, lab_inv = np.unique(labels, return_inverse=True)
+    pair = vox * len(lab_ids) + lab_inv.ravel()
+    pc = np.bincount(pair, minlength=nvox * len(lab_ids)).reshape(nvox, len(lab_ids))
+    majority = lab_ids[pc.argmax(1)]
+    means = [np.stack([np.bincount(vox, weights=e.reshape(len(vox), -1)[:, k], minlength=nvox)
+                       for k in range(e.reshape(len(vox), -1).shape[1])], 1) / counts[:, None] for e in extra]
+    return mean, majority, means
+
+
+def visible_pixels(points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float, float, float, float],
+                   depth: np.ndarray, tolerance: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which points a pinhole view sees, and at which pixel: (point index, row, column) arrays.
+
+    ``c2w`` is nerfstudio's (3, 4) camera-to-world (OpenGL: x right, y up, looking along -z); ``depth`` the
+    rendered distance along each pixel's unit ray. A point is seen when it is in front of the camera, inside the
+    image and within ``tolerance`` of the rendered depth; a point behind the rendered surface is occluded.
+    """
+    fx, fy, cx, cy = intrinsics
+    r, t = c2w[:3, :3].astype(np.float64), c2w[:3, 3].astype(np.float64)
+    local = (points.astype(np.float64) - t) @ r
+    z = -local[:, 2]
+    front = z > 1e-6
+    safe_z = np.where(front, z, 1.0)
+    u = fx * local[:, 0] / safe_z + cx
+    v = -fy * local[:, 1] / safe_z + cy
+    h, w = depth.shape
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx = np.nonzero(inside)[0]
+    ui, vi = u[idx].astype(np.int64), v[idx].astype(np.int64)
+    dist = np.linalg.norm(local[idx], axis=1)
+    seen = np.abs(dist - depth[vi, ui]) < tolerance
+    return idx[seen], vi[seen], ui[seen]
+
+
+def instance_scores(instance: np.ndarray, confidence: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Per instance a confidence in [0, 1]: the mean rendered probability over its points (AP needs real scores)."""
+    ids = np.unique(instance[instance > 0])
+    if len(ids) == 0:
+        return ids, np.zeros(0, np.float32)
+    sums = np.bincount(instance, weights=confidence, minlength=int(ids.max()) + 1)
+    counts = np.bincount(instance, minlength=int(ids.max()) + 1)
+    return ids, (sums[ids] / np.maximum(counts[ids], 1)).astype(np.float32)
+
+
+def row_majority(rows: np.ndarray, labels: np.ndarray, num_rows: int, weights: Optional[np.ndarray] = None):
+    """Per row (0..num_rows-1) the most frequent label among its (row, label) pairs, ties to the smaller label.
+
+    Returns (winner, count, weight_sum, total) per row; rows without pairs get winner -1. 1D keys only (numpy's
+    ``unique(axis=0)`` is two orders of magnitude slower on millions of pairs).
+    """
+    rows = np.asarray(rows, dtype=np.int64)
+    labels = np.asarray(labels, dtype=np.int64)
+    winner = np.full(num_rows, -1, dtype=np.int64)
+    count = np.zeros(num_rows, dtype=np.int64)
+    wsum = np.zeros(num_rows, dtype=np.float64)
+    total = np.bincount(rows, minlength=num_rows)
+    if len(rows) == 0:
+        return winner, count, wsum, total
+    lab_values, lab_c = np.unique(labels, return_inverse=True)
+    lab_c = lab_c.reshape(-1)
+    nl = len(lab_values)
+    keys, inverse, counts = np.unique(rows * nl + lab_c, return_inverse=True, return_counts=True)
+    ws = np.bincount(inverse.reshape(-1), weights=weights, minlength=len(keys)) if weights is not None else None
+    k_row, k_lab = keys // nl, keys % nl
+    # keys are sorted by (row, label): order by row, then count descending, then label ascending
+    order = np.lexsort((k_lab, -counts, k_row))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = k_row[order[1:]] != k_row[order[:-1]]
+    win = order[first]
+    winner[k_row[win]] = lab_values[k_lab[win]]
+    count[k_row[win]] = counts[win]
+    if ws is not None:
+        wsum[k_row[win]] = ws[win]
+    return winner, count, wsum, total

@@ -1,0 +1,66 @@
+"""Multi-view semantic voting on a trained pipeline (paper Sec. 3.5), run by the pipeline after training and by
+``cues3d vote``; the voting itself is :mod:`cues3d_ns.core.semantics`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+from cues3d_ns.core import semantics
+from cues3d_ns.io import label_io, layout, safe_io
+from cues3d_ns.io.votes import save_votes
+from cues3d_ns.method.state import PHASE_CROSS_ENTROPY
+
+
+def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file: Optional[Path] = None,
+                   stuff_names: Optional[Sequence[str]] = None) -> Optional[Dict]:
+    """Multi-view semantic voting (paper Sec. 3.5) over the training views; stores the result on the model.
+
+    Uses the corrected maps M̃ of phase 3 and the user's 2D semantic maps (any open-vocabulary segmenter; per
+    frame ``semantic_file_path`` or ``semantics/<stem>.png``) with ``classes.txt``. Returns None when the scene
+    has no semantic maps (nothing to vote with).
+    """
+    dm = pipeline.datamanager
+    data = Path(dm.config.dataparser.data)
+    root = label_io.data_root(data)
+    filenames = dm.train_dataparser_outputs.image_filenames
+    if semantics_dir is not None:
+        paths = [Path(semantics_dir) / f"{Path(p).stem}.png" for p in filenames]
+    else:
+        paths = label_io.resolve_label_paths(data, filenames, label_io.SEMANTIC_KEY, label_io.SEMANTIC_DIR)
+    classes_file = Path(classes_file) if classes_file is not None else root / layout.CLASSES_FILE
+    if not any(p.is_file() for p in paths) or not classes_file.is_file():
+        return None
+    if int(pipeline.labels.phase) != PHASE_CROSS_ENTROPY:
+        raise RuntimeError("semantic voting needs the corrected instance maps of phase 3; train past the phase switch")
+    names = label_io.read_class_names(classes_file)
+    instance_maps = pipeline.labels.all_maps()
+    semantic_maps = []
+    for path, m in zip(paths, instance_maps):
+        sem = label_io.fit_to_camera(label_io.read_label_map(path, "semantic map"), *m.shape, path, "semantic map")
+        if int(sem.max(initial=0)) >= len(names):
+            raise label_io.LabelDataError(
+                f"{path}: semantic map has class index {int(sem.max())} but {classes_file} lists only {len(names)} classes (0..{len(names) - 1})"
+            )
+        semantic_maps.append(sem)
+    num_slots = pipeline.model.config.num_instances
+    votes = semantics.voting_matrix(instance_maps, semantic_maps, num_instances=num_slots - 1, num_classes=len(names))
+    inst_class = semantics.instance_classes(votes)
+    inst_score = semantics.instance_class_confidence(votes)
+    stuff = semantics.stuff_class_ids(names, stuff_names) if stuff_names is not None else semantics.stuff_class_ids(names)
+    colors = semantics.semantic_palette(len(names))
+    pipeline.model.semantics.set(inst_class, inst_score, names, colors, stuff)
+    return {"votes": votes, "instance_class": inst_class, "instance_score": inst_score, "class_names": names,
+            "stuff_ids": list(stuff)}
+
+
+def save_vote_result(run_dir: Path, result: Dict) -> Path:
+    """``RUN/semantic_votes.npz`` (V, classes, stuff) + a readable ``RUN/instance_classes.json``."""
+    path = Path(run_dir) / layout.VOTES_FILE
+    save_votes(path, result["votes"], result["class_names"], result["stuff_ids"])
+    names = result["class_names"]
+    table = [{"instance": int(u), "class": names[int(c)], "class_id": int(c), "votes": int(result["votes"][u].sum()),
+              "confidence": round(float(result["instance_score"][u]), 3)}
+             for u, c in enumerate(result["instance_class"]) if u > 0 and result["votes"][u].sum() > 0]
+    safe_io.write_json(Path(run_dir) / layout.INSTANCE_CLASSES_FILE, table, indent=1)
+    return path
