@@ -203,6 +203,8 @@ class Vote:
     """Class list, one name per line, line 0 'unlabeled' (default: the scene's classes.txt)."""
     stuff: Optional[List[str]] = None
     """Class names treated as stuff (default: wall floor ceiling, the ScanNet convention)."""
+    rule: Optional[Literal["overlap", "iou"]] = None
+    """Per-view vote: the class overlapping the instance most (overlap, paper) or of highest IoU (iou); default: the run's --pipeline.vote-rule."""
     clip_checkpoint: Optional[Path] = None
     """'Cues3D (CLIP)': vote with CLIP mask scores instead of semantic maps, from this local weights file."""
     clip_model: str = "ViT-B-16"
@@ -222,7 +224,7 @@ class Vote:
             result = vote_with_clip(pipeline, self.clip_model, self.clip_checkpoint, self.classes, self.stuff,
                                     self.clip_threshold, self.clip_config_file)
         else:
-            result = vote_semantics(pipeline, self.semantics, self.classes, self.stuff)
+            result = vote_semantics(pipeline, self.semantics, self.classes, self.stuff, self.rule)
         if result is None:
             raise SystemExit("cues3d vote: no semantic maps / classes.txt found (pass --semantics and --classes, "
                              "or --clip-checkpoint)")

@@ -269,12 +269,13 @@ def instance_scores(instance: np.ndarray, confidence: np.ndarray) -> Tuple[np.nd
 
 # ---------------------------------------------------------------------- semantics
 def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file: Optional[Path] = None,
-                   stuff_names: Optional[Sequence[str]] = None) -> Optional[Dict]:
+                   stuff_names: Optional[Sequence[str]] = None, rule: Optional[str] = None) -> Optional[Dict]:
     """Multi-view semantic voting (paper Sec. 3.5) over the training views; stores the result on the model.
 
     Uses the corrected maps M̃ of phase 3 and the user's 2D semantic maps (any open-vocabulary segmenter; per
-    frame ``semantic_file_path`` or ``semantics/<stem>.png``) with ``classes.txt``. Returns None when the scene
-    has no semantic maps (nothing to vote with).
+    frame ``semantic_file_path`` or ``semantics/<stem>.png``) with ``classes.txt``. ``rule``: the per-view vote
+    (``overlap`` / ``iou``; default: the run's ``--pipeline.vote-rule``, older runs: the paper's overlap). Returns
+    None when the scene has no semantic maps (nothing to vote with).
     """
     from cues3d_ns import label_io, semantics
 
@@ -302,14 +303,17 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
             )
         semantic_maps.append(sem)
     num_slots = pipeline.model.config.num_instances
-    votes = semantics.voting_matrix(instance_maps, semantic_maps, num_instances=num_slots - 1, num_classes=len(names))
+    if rule is None:
+        rule = getattr(pipeline.config, "vote_rule", "overlap")
+    votes = semantics.voting_matrix(instance_maps, semantic_maps, num_instances=num_slots - 1, num_classes=len(names),
+                                    rule=rule)
     inst_class = semantics.instance_classes(votes)
     inst_score = semantics.instance_class_confidence(votes)
     stuff = semantics.stuff_class_ids(names, stuff_names) if stuff_names is not None else semantics.stuff_class_ids(names)
     colors = semantics.semantic_palette(len(names))
     pipeline.model.semantics.set(inst_class, inst_score, names, colors, stuff)
     return {"votes": votes, "instance_class": inst_class, "instance_score": inst_score, "class_names": names,
-            "stuff_ids": list(stuff)}
+            "stuff_ids": list(stuff), "rule": rule}
 
 
 def vote_with_clip(pipeline, clip_model: str, clip_checkpoint: Path, classes_file: Optional[Path] = None,

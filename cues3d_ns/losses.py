@@ -114,13 +114,26 @@ def hungarian_instance_loss(
     }
 
 
-def instance_cross_entropy(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+def instance_cross_entropy(logits: torch.Tensor, labels: torch.Tensor, balance: float = 0.0) -> torch.Tensor:
     """Phase-3 loss (paper Eq. L_3rd): softmax cross-entropy against the corrected global IDs.
 
     The paper's extra ``1/U`` factor is a constant scale folded into the loss weight. Rays whose corrected label
     is 0 (no mask) are excluded.
+
+    Args:
+        logits: (num_rays, U) instance logits.
+        labels: (num_rays,) corrected global IDs, 0 = no mask.
+        balance: b >= 0. Each ray is weighted by n_u^-b, n_u = the rays of its ID in this batch, weights rescaled to
+            mean 1 over the kept rays. 0 is the paper's plain mean; 1 makes every instance of the batch count
+            equally, so a cup's few rays are not outvoted by the table's many (issue 17).
     """
     keep = labels > 0
     if not bool(keep.any()):
         return logits.sum() * 0.0
-    return F.cross_entropy(logits[keep], labels[keep].long())
+    labels = labels[keep].long()
+    per_ray = F.cross_entropy(logits[keep], labels, reduction="none")
+    if balance == 0.0:
+        return per_ray.mean()
+    _, inverse, counts = torch.unique(labels, return_inverse=True, return_counts=True)
+    weights = counts[inverse].to(per_ray.dtype).pow(-balance)
+    return (weights * per_ray).sum() / weights.sum()

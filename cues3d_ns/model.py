@@ -91,6 +91,8 @@ class Cues3DModelConfig(NerfactoModelConfig):
     """Weight of the phase-1 term pushing unmatched slots to zero probability (DM-NeRF)."""
     cross_entropy_loss_mult: float = 1.0
     """Weight of the phase-3 instance cross-entropy."""
+    cross_entropy_balance: float = 0.0
+    """Phase 3: weight each ray by (its ID's rays in the batch)^-b; 1 = every instance of the batch counts equally, 0 = plain mean (paper)."""
     output_instance_logits: bool = False
     """Also return the raw U-channel logits when rendering whole images (memory-heavy; training always uses them)."""
     clip_model: str = "ViT-B-16"
@@ -331,7 +333,7 @@ class Cues3DModel(NerfactoModel):
                 metrics["instance_unmatched"] = terms["unmatched"].detach()
                 metrics["instance_num_masks"] = terms["num_masks"]
             else:
-                metrics["instance_ce"] = instance_cross_entropy(logits, labels)
+                metrics["instance_ce"] = instance_cross_entropy(logits, labels, self.config.cross_entropy_balance)
                 with torch.no_grad():
                     keep = labels > 0
                     acc = (logits.argmax(-1)[keep] == labels[keep]).float().mean() if keep.any() else torch.tensor(0.0)

@@ -82,6 +82,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Drop connected pieces of a 2D mask smaller than this fraction of the image before back-projection (authors: 50 px at 640x480)."""
     phase2_downscale: int = 1
     """Render phase 2 at 1/N of the training resolution (N x N fewer rays; the 3D masks are voxelized at voxel-size anyway)."""
+    vote_rule: Literal["overlap", "iou"] = "overlap"
+    """Semantic voting after training: each view's vote goes to the class overlapping the instance most ('overlap', paper Sec. 3.5) or of highest IoU with it ('iou': a small instance spilling onto the table under it still votes its own class)."""
     deterministic: Literal["auto", "on", "off"] = "auto"
     """torch's deterministic algorithms: 'auto' = on for CPU runs (same seed, bit-identical run; without it the hash grids' multi-threaded backward sums in varying order), off on CUDA (tinycudann's hash-grid backward uses atomics either way)."""
     save_corrected_maps: bool = True

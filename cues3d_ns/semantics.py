@@ -10,6 +10,12 @@ and the votes are summed over views, V = Σ_n V_n. Each instance takes the class
 per view (rather than per pixel) is the point of the paper's scheme: a view in which an object is large cannot
 outvote several views that see it correctly, and a class that is wrong in a minority of views loses.
 
+Variant (``rule="iou"``, not in the paper, issue 17): the view's vote goes to the class of highest IoU with the
+instance, |I ∩ S_c| / |I ∪ S_c|, instead of the largest overlap |I ∩ S_c|. The two agree whenever the instance
+covers its class well; they differ for a small instance whose rendered or filled region spills onto the large
+surface under it (a cup whose pixels are 40 % cup and 60 % table votes table by overlap, cup by IoU, because the
+table's region in that view is far larger than the spill).
+
 Conventions (shared with ``label_io`` and ``classes.txt``): class 0 is "none/unlabeled" and never receives votes;
 instance 0 is "no instance" and never votes; ``V`` has shape (K+1, C), row/column 0 included so that indices are
 IDs. Ties go to the smaller class ID, instances without votes get class 0.
@@ -38,6 +44,7 @@ from cues3d_ns.palette import colorize_ids
 __all__ = [
     "DEFAULT_STUFF",
     "PANOPTIC_LABEL_DIVISOR",
+    "VOTE_RULES",
     "SemanticVotes",
     "add_votes",
     "colorize_panoptic",
@@ -76,6 +83,10 @@ def _check_ids(array: np.ndarray, upper: int, what: str, view: int) -> None:
         raise ValueError(f"view {view}: {what} map has IDs in [{lo}, {hi}], expected 0..{upper}")
 
 
+VOTE_RULES: Tuple[str, ...] = ("overlap", "iou")
+"""Per-view vote rules: ``overlap`` (paper: the class overlapping the instance most), ``iou`` (highest IoU)."""
+
+
 def view_votes(
     instance_map: np.ndarray,
     sem_map: np.ndarray,
@@ -83,12 +94,16 @@ def view_votes(
     num_classes: int,
     ignore_class: Optional[int] = 0,
     view: int = 0,
+    rule: str = "overlap",
 ) -> Tuple[np.ndarray, np.ndarray]:
     """The votes of one view as (instance IDs, their class): one entry per instance that casts a vote.
 
-    An instance votes for the class it overlaps most in this view (ties → smaller class ID). Pixels of
-    ``ignore_class`` do not count, so an instance seen only over ignored pixels casts no vote.
+    An instance votes for the class it overlaps most in this view (``rule="overlap"``, the paper's), or of highest
+    IoU with it (``rule="iou"``); ties → smaller class ID. Pixels of ``ignore_class`` do not count (neither in
+    the overlaps nor in the IoU's union), so an instance seen only over ignored pixels casts no vote.
     """
+    if rule not in VOTE_RULES:
+        raise ValueError(f"vote rule {rule!r}: expected one of {', '.join(VOTE_RULES)}")
     inst = np.asarray(instance_map)
     sem = np.asarray(sem_map)
     if inst.shape != sem.shape:
@@ -104,7 +119,12 @@ def view_votes(
     overlap = np.bincount(inst[keep] * num_classes + sem[keep], minlength=(num_instances + 1) * num_classes)
     overlap = overlap.reshape(num_instances + 1, num_classes)
     voters = np.flatnonzero(overlap.any(axis=1))
-    return voters, overlap[voters].argmax(axis=1)  # argmax takes the first maximum: ties → smaller class ID
+    score = overlap[voters]
+    if rule == "iou":
+        # Union over the counted pixels of this view: instance area + class area − overlap (> 0 where overlap > 0).
+        union = score.sum(axis=1, keepdims=True) + overlap.sum(axis=0, keepdims=True) - score
+        score = score / np.maximum(union, 1)
+    return voters, score.argmax(axis=1)  # argmax takes the first maximum: ties → smaller class ID
 
 
 def add_votes(votes: np.ndarray, instance_ids: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
@@ -119,6 +139,7 @@ def voting_matrix(
     num_instances: int,
     num_classes: int,
     ignore_class: Optional[int] = 0,
+    rule: str = "overlap",
 ) -> np.ndarray:
     """V = Σ_n V_n, shape (num_instances+1, num_classes) int64 (paper Sec. 3.5; see the module docstring).
 
@@ -128,12 +149,13 @@ def voting_matrix(
         num_instances: K, the largest instance ID.
         num_classes: C, the number of classes including class 0.
         ignore_class: the "none" class whose pixels never count (None: every class counts).
+        rule: the per-view vote, ``overlap`` (paper) or ``iou`` (see the module docstring).
     """
     if len(instance_maps) != len(semantic_maps):
         raise ValueError(f"{len(instance_maps)} instance maps but {len(semantic_maps)} semantic maps")
     votes = np.zeros((num_instances + 1, num_classes), dtype=np.int64)
     for n, (inst, sem) in enumerate(zip(instance_maps, semantic_maps)):
-        voters, winners = view_votes(inst, sem, num_instances, num_classes, ignore_class, view=n)
+        voters, winners = view_votes(inst, sem, num_instances, num_classes, ignore_class, view=n, rule=rule)
         votes[voters, winners] += 1  # voters are unique within a view: plain fancy-index increment is exact
     return votes
 

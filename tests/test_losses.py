@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from cues3d_ns.losses import hungarian_costs, hungarian_instance_loss, instance_cross_entropy
 
@@ -91,3 +92,24 @@ def test_cross_entropy_ignores_unlabeled_and_prefers_truth():
     noisy = good.clone()
     noisy[3:] = torch.randn(2, 6) * 100
     assert torch.allclose(instance_cross_entropy(good, labels), instance_cross_entropy(noisy, labels))
+
+
+def test_cross_entropy_balance_counts_every_instance_equally():
+    """b = 1: a 2-ray instance weighs as much as a 6-ray one; b = 0 is the plain per-ray mean (hand-computed)."""
+    labels = torch.tensor([1, 1, 1, 1, 1, 1, 2, 2, 0])
+    logits = torch.zeros(9, 4)
+    logits[:6, 1] = 10.0  # instance 1 right (loss ~0)
+    # instance 2 uniform over 4 slots: loss ln 4 per ray; the label-0 ray is excluded whatever its logits.
+    per2 = math.log(4.0)
+    plain = instance_cross_entropy(logits, labels)
+    balanced = instance_cross_entropy(logits, labels, balance=1.0)
+    small_right = float(F.cross_entropy(logits[:1], labels[:1]))
+    assert plain.item() == pytest.approx((6 * small_right + 2 * per2) / 8, rel=1e-5)
+    assert balanced.item() == pytest.approx((small_right + per2) / 2, rel=1e-5)
+    half = instance_cross_entropy(logits, labels, balance=0.5)
+    w1, w2 = 6 ** -0.5, 2 ** -0.5
+    assert half.item() == pytest.approx((6 * w1 * small_right + 2 * w2 * per2) / (6 * w1 + 2 * w2), rel=1e-5)
+    # Balancing changes weights only: relabelling IDs leaves it unchanged, and one ID alone equals the plain mean.
+    assert instance_cross_entropy(logits[:, [0, 2, 1, 3]], torch.tensor([2] * 6 + [1, 1, 0]), 1.0).item() == \
+        pytest.approx(balanced.item(), rel=1e-6)
+    assert instance_cross_entropy(logits[:6], labels[:6], 1.0).item() == pytest.approx(small_right, rel=1e-5)

@@ -181,3 +181,33 @@ def test_save_load_roundtrip(tmp_path):
 def test_class_names_reader_is_label_io(tmp_path):
     (tmp_path / "classes.txt").write_text("\n".join(NAMES) + "\n\n")
     assert semantics.load_class_names(tmp_path / "classes.txt") == NAMES
+
+
+def test_iou_rule_lets_a_small_instance_that_spills_onto_the_table_vote_its_own_class():
+    """A 10-pixel cup instance, 4 px over cup (class 2, 5 px in the view) and 6 px over table (class 1, 60 px):
+    overlap votes table (6 > 4), IoU votes cup (4/11 vs 6/64). The table instance votes table under both rules."""
+    sem = np.zeros((8, 10), np.int64)
+    sem[:6, :] = 1          # table: 60 px
+    sem[6, :5] = 2          # cup: 5 px
+    inst = np.zeros_like(sem)
+    inst[:6, :] = 1         # table instance over the table...
+    inst[5, 4:10] = 2       # ...but its last 6 table pixels belong to the cup instance
+    inst[6, :4] = 2         # and 4 of the 5 cup pixels
+    ids, cls = semantics.view_votes(inst, sem, num_instances=2, num_classes=3)
+    assert dict(zip(ids.tolist(), cls.tolist())) == {1: 1, 2: 1}
+    ids, cls = semantics.view_votes(inst, sem, num_instances=2, num_classes=3, rule="iou")
+    assert dict(zip(ids.tolist(), cls.tolist())) == {1: 1, 2: 2}
+    # Summed over views exactly as the overlap rule; an unknown rule is named.
+    votes = semantics.voting_matrix([inst, inst], [sem, sem], num_instances=2, num_classes=3, rule="iou")
+    assert votes.tolist() == [[0, 0, 0], [0, 2, 0], [0, 0, 2]]
+    with pytest.raises(ValueError, match="vote rule 'area'"):
+        semantics.view_votes(inst, sem, 2, 3, rule="area")
+
+
+def test_iou_rule_ignores_class_zero_in_the_union():
+    """Unlabelled pixels neither vote nor enlarge the union: the IoU rule equals overlap when one class is seen."""
+    sem = np.array([[0, 0, 3, 3]])
+    inst = np.array([[1, 1, 1, 0]])
+    for rule in semantics.VOTE_RULES:
+        ids, cls = semantics.view_votes(inst, sem, num_instances=1, num_classes=4, rule=rule)
+        assert ids.tolist() == [1] and cls.tolist() == [3]
