@@ -51,6 +51,7 @@ __all__ = [
     "load_clip",
     "mask_crops",
     "rank_instances",
+    "rank_with_embeddings",
     "score_masks",
     "similarity_scores",
     "votes_from_scores",

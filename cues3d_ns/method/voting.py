@@ -13,12 +13,13 @@ from cues3d_ns.method.state import PHASE_CROSS_ENTROPY
 
 
 def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file: Optional[Path] = None,
-                   stuff_names: Optional[Sequence[str]] = None) -> Optional[Dict]:
+                   stuff_names: Optional[Sequence[str]] = None, rule: Optional[str] = None) -> Optional[Dict]:
     """Multi-view semantic voting (paper Sec. 3.5) over the training views; stores the result on the model.
 
     Uses the corrected maps M̃ of phase 3 and the user's 2D semantic maps (any open-vocabulary segmenter; per
-    frame ``semantic_file_path`` or ``semantics/<stem>.png``) with ``classes.txt``. Returns None when the scene
-    has no semantic maps (nothing to vote with).
+    frame ``semantic_file_path`` or ``semantics/<stem>.png``) with ``classes.txt``. ``rule``: the per-view vote
+    (``overlap`` / ``iou``; default: the run's ``--pipeline.vote-rule``, older runs: the paper's overlap). Returns
+    None when the scene has no semantic maps (nothing to vote with).
     """
     dm = pipeline.datamanager
     data = Path(dm.config.dataparser.data)
@@ -44,14 +45,17 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
             )
         semantic_maps.append(sem)
     num_slots = pipeline.model.config.num_instances
-    votes = semantics.voting_matrix(instance_maps, semantic_maps, num_instances=num_slots - 1, num_classes=len(names))
+    if rule is None:
+        rule = getattr(pipeline.config, "vote_rule", "overlap")
+    votes = semantics.voting_matrix(instance_maps, semantic_maps, num_instances=num_slots - 1, num_classes=len(names),
+                                    rule=rule)
     inst_class = semantics.instance_classes(votes)
     inst_score = semantics.instance_class_confidence(votes)
     stuff = semantics.stuff_class_ids(names, stuff_names) if stuff_names is not None else semantics.stuff_class_ids(names)
     colors = semantics.semantic_palette(len(names))
     pipeline.model.semantics.set(inst_class, inst_score, names, colors, stuff)
     return {"votes": votes, "instance_class": inst_class, "instance_score": inst_score, "class_names": names,
-            "stuff_ids": list(stuff)}
+            "stuff_ids": list(stuff), "rule": rule}
 
 
 def save_vote_result(run_dir: Path, result: Dict) -> Path:
