@@ -306,7 +306,7 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
     from cues3d_ns.cli import Eval
 
     res = ev.evaluate_run(Eval(gt=synth_scene / "gt", load_config=tmp_path / "config.yml", protocol=("sensor-depth",),
-                               output=tmp_path / "eval.json"), pipeline)
+                               output=tmp_path / "eval.json"), SimpleNamespace(pipeline=pipeline, render_cache=None))
     row = res["3d_sensor_depth"]
     assert row["frames"] == len(stems) and row["ap_subset"] >= 0.90, row
     # same vertices as from the maps on disk (the confidences differ: rendered 0.8 vs vote share)
