@@ -311,8 +311,8 @@ class RenderLabels:
     """Output folder."""
     split: Literal["train", "test"] = "test"
     """train = the training frames; test = nerfstudio's held-out eval split (the paper's 20 %)."""
-    min_accumulation: float = 0.5
-    """Pixels with less rendered opacity get ID 0 (nothing there)."""
+    min_accumulation: float = 0.0
+    """Pixels with less rendered opacity get ID 0 (0 = every pixel labelled, as cues3d eval scores held-out renders)."""
     into_scene: bool = False
     """Allow --output inside a scene's gt/, instances/, semantics/ or images/ (replaces the files there)."""
 
@@ -421,7 +421,9 @@ class Eval:
     metres_per_unit: Optional[float] = None
     """Metres per unit of the poses and points (default: the run's setting; 1 with --predictions)."""
     min_accumulation: float = 0.5
-    """Pixels with less rendered opacity carry no label (no surface there)."""
+    """rendered protocol: training-view pixels with less rendered opacity carry no label (their rendered depth is no surface)."""
+    held_out_min_accumulation: float = 0.0
+    """Held-out frames (2D metrics, sensor-depth protocol): pixels with less rendered opacity carry no label; 0 = every pixel labelled, as Panoptic Lifting's PQ^scene and the authors' cloud_pair.py score renders."""
     figure_frames: int = 12
     """Held-out frames shown in eval_frames.png (GT | rgb | instances | panoptic per row); 0 = no figure."""
 

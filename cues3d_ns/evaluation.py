@@ -691,7 +691,10 @@ def evaluate_run(cmd, pipeline=None) -> Dict:
         has_2d_gt = all((gt / "instance" / f"{s}.png").is_file() for s in test_stems)
         need = has_2d_gt or "sensor-depth" in protocols
         keep_rgb = figure_indices(len(test_stems), figure_frames)
-        frames = _frames_from_pipeline(pipeline, cmd.min_accumulation, inst_class_arr, keep_rgb) if need else []
+        # Held-out renders are scored whole (no opacity cut), as the reference protocols do: the argmax of the rendered
+        # logits is the label wherever the field is semi-transparent (a 160x120 floor often renders at opacity < 0.5).
+        frames = (_frames_from_pipeline(pipeline, cmd.held_out_min_accumulation, inst_class_arr,
+                                        keep_rgb) if need else [])
         out_dir = Path(cmd.output).parent if cmd.output else run_dir_of(cmd.load_config)
 
     # ------------------------------------------------------------------ 2D on the held-out frames

@@ -257,10 +257,13 @@ def test_depth_camera_with_its_own_intrinsics(synth_scene, tmp_path):
     assert res["3d_sensor_depth"]["ap_subset"] >= 0.75  # measured 0.81: the border votes cost the small objects
 
 
-def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path):
+@pytest.mark.parametrize("opacity", [1.0, 0.3])
+def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path, opacity):
     """`cues3d eval --load-config` renders the held-out cameras in nerfstudio's normalised frame
     (p_model = s (R p + t)); the sensor-depth protocol must undo that to meet the GT points. A stand-in model that
-    renders the GT maps through cameras in a rotated, shifted, scaled frame must score like the maps themselves."""
+    renders the GT maps through cameras in a rotated, shifted, scaled frame must score like the maps themselves.
+    Held-out renders are scored whole by default (Panoptic Lifting, the authors' cloud_pair.py), so the same
+    holds at opacity 0.3; ``held_out_min_accumulation`` 0.5 then leaves every pixel unlabelled."""
     from types import SimpleNamespace
 
     import torch
@@ -291,7 +294,7 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
             h, w = inst.shape
             z = torch.zeros(h, w)
             return {"instance_id": torch.from_numpy(inst.astype(np.int32)), "instance_confidence": z + 0.8,
-                    "accumulation": z + 1, "depth": z, "points": torch.zeros(h, w, 3), "rgb": torch.zeros(h, w, 3)}
+                    "accumulation": z + opacity, "depth": z, "points": torch.zeros(h, w, 3), "rgb": torch.zeros(h, w, 3)}
 
     outputs = SimpleNamespace(image_filenames=[synth_scene / "images" / f"{st}.png" for st in stems])
     pipeline = SimpleNamespace(
@@ -311,6 +314,10 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
     maps = _eval(gt=synth_scene / "gt", predictions=_perfect_maps(synth_scene, tmp_path / "p"), protocol=("sensor-depth",),
                  output=tmp_path / "maps.json")["3d_sensor_depth"]
     assert (row["points_projected"], row["points_filled"]) == (maps["points_projected"], maps["points_filled"])
+    if opacity < 0.5:
+        cut = ev.evaluate_run(Eval(gt=synth_scene / "gt", load_config=tmp_path / "config.yml", protocol=("sensor-depth",),
+                                   output=tmp_path / "cut.json", held_out_min_accumulation=0.5), pipeline)
+        assert cut["3d_sensor_depth"]["points_projected"] == 0
 
 
 # ------------------------------------------------------------------ small objects: per-class 2D table, recall by size
