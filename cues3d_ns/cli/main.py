@@ -313,8 +313,8 @@ class RenderLabels:
     """Output folder."""
     split: Literal["train", "test"] = "test"
     """train = the training frames; test = nerfstudio's held-out eval split (the paper's 20 %)."""
-    min_accumulation: float = 0.5
-    """Pixels with less rendered opacity get ID 0 (nothing there)."""
+    min_accumulation: float = 0.0
+    """Pixels with less rendered opacity get ID 0 (0 = every pixel labelled, as cues3d eval scores held-out renders)."""
     into_scene: bool = False
     """Allow --output inside a scene's gt/, instances/, semantics/ or images/ (replaces the files there)."""
 

@@ -647,7 +647,9 @@ class EvalSettings:
     metres_per_unit: Optional[float] = None
     """Metres per unit of the poses and points (default: the run's setting; 1 with --predictions)."""
     min_accumulation: float = 0.5
-    """Pixels with less rendered opacity carry no label (no surface there)."""
+    """rendered protocol: training-view pixels with less rendered opacity carry no label (their rendered depth is no surface)."""
+    held_out_min_accumulation: float = 0.0
+    """Held-out frames (2D metrics, sensor-depth protocol): pixels with less rendered opacity carry no label; 0 = every pixel labelled, as Panoptic Lifting's PQ^scene and the authors' cloud_pair.py score renders."""
     figure_frames: int = 12
     """Held-out frames shown in eval_frames.png (GT | rgb | instances | panoptic per row); 0 = no figure."""
 
@@ -715,7 +717,10 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
         has_2d_gt = all((gt / layout.GT_INSTANCE_DIR / f"{s}.png").is_file() for s in test_stems)
         need = has_2d_gt or "sensor-depth" in protocols
         keep_rgb = figure_indices(len(test_stems), figure_frames)
-        frames = _frames_from_pipeline(pipeline, cmd.min_accumulation, inst_class_arr, keep_rgb, cache) if need else []
+        # Held-out renders are scored whole (no opacity cut), as the reference protocols do: the argmax of the rendered
+        # logits is the label wherever the field is semi-transparent (a 160x120 floor often renders at opacity < 0.5).
+        frames = (_frames_from_pipeline(pipeline, cmd.held_out_min_accumulation, inst_class_arr,
+                                        keep_rgb, cache) if need else [])
         out_dir = Path(cmd.output).parent if cmd.output else run_dir_of(cmd.load_config)
 
     # ------------------------------------------------------------------ 2D on the held-out frames
