@@ -308,8 +308,9 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
                                     config=SimpleNamespace(dataparser=SimpleNamespace(data=synth_scene))))
     from cues3d_ns.cli import Eval
 
+    session = SimpleNamespace(pipeline=pipeline, render_cache=None)  # what evaluate_run needs of a RunSession
     res = ev.evaluate_run(Eval(gt=synth_scene / "gt", load_config=tmp_path / "config.yml", protocol=("sensor-depth",),
-                               output=tmp_path / "eval.json"), SimpleNamespace(pipeline=pipeline, render_cache=None))
+                               output=tmp_path / "eval.json"), session)
     row = res["3d_sensor_depth"]
     assert row["frames"] == len(stems) and row["ap_subset"] >= 0.90, row
     # same vertices as from the maps on disk (the confidences differ: rendered 0.8 vs vote share)
@@ -318,7 +319,7 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
     assert (row["points_projected"], row["points_filled"]) == (maps["points_projected"], maps["points_filled"])
     if opacity < 0.5:
         cut = ev.evaluate_run(Eval(gt=synth_scene / "gt", load_config=tmp_path / "config.yml", protocol=("sensor-depth",),
-                                   output=tmp_path / "cut.json", held_out_min_accumulation=0.5), pipeline)
+                                   output=tmp_path / "cut.json", held_out_min_accumulation=0.5), session)
         assert cut["3d_sensor_depth"]["points_projected"] == 0
 
 
