@@ -37,13 +37,19 @@ INSTANCE_INDICES = "instance_indices"
 
 
 def sample_labelled_pixels(label_map: torch.Tensor, num: int, generator: torch.Generator,
-                           mode: Literal["pixels", "masks"] = "pixels") -> Optional[torch.Tensor]:
+                           mode: Literal["pixels", "masks", "mixed"] = "pixels") -> Optional[torch.Tensor]:
     """(num, 2) (y, x) pixels with a label != 0 from one (H, W) map, or None if it has none.
 
     ``pixels``: uniform over labelled pixels, with replacement (the authors' sampler), so masks get rays in
     proportion to their area. ``masks``: first a mask uniformly, then a pixel inside it, so a 30-pixel mask gets as
-    many rays as the wall (the Hungarian cost is per mask, not per pixel).
+    many rays as the wall (the Hungarian cost is per mask, not per pixel). ``mixed``: half the rays each way, so
+    small masks are seen every step and large ones keep rays in proportion to their area.
     """
+    if mode == "mixed":
+        half = num // 2
+        parts = [sample_labelled_pixels(label_map, half, generator, "pixels"),
+                 sample_labelled_pixels(label_map, num - half, generator, "masks")]
+        return None if parts[0] is None else torch.cat(parts, dim=0)
     flat = label_map.reshape(-1).long()
     idx = torch.nonzero(flat > 0, as_tuple=False)[:, 0]
     if idx.numel() == 0:
@@ -86,8 +92,8 @@ class Cues3DDataManagerConfig(VanillaDataManagerConfig):
     """Dataparser (nerfstudio-data by default; colmap etc. work too); the default holds out 20 % of frames at equal intervals for evaluation (paper 4.1)."""
     instance_rays_per_batch: int = 4096
     """Phase 1: labelled pixels drawn from one image per step for the Hungarian loss (authors: as many as RGB rays)."""
-    instance_sampling: Literal["pixels", "masks"] = "pixels"
-    """Phase 1: draw the instance rays uniformly over labelled pixels (authors) or uniformly over masks, then pixels."""
+    instance_sampling: Literal["pixels", "masks", "mixed"] = "pixels"
+    """Phase 1: draw the instance rays uniformly over labelled pixels (authors), uniformly over masks then pixels, or half each (mixed)."""
     instance_key: str = label_io.INSTANCE_KEY
     """transforms.json frame key naming a frame's instance mask file."""
     instance_dir: str = label_io.INSTANCE_DIR

@@ -37,8 +37,19 @@ def test_mask_sampling_gives_every_mask_the_same_share():
     assert small == {(y, x) for y in range(35, 39) for x in range(45, 49)}
 
 
-def test_an_unlabelled_image_gives_no_instance_rays():
-    assert sample_labelled_pixels(torch.zeros(4, 4, dtype=torch.int16), 8, torch.Generator(), "pixels") is None
+def test_mixed_sampling_is_half_area_proportional_half_per_mask():
+    """mixed: the small mask's share is (16/1216 + 1/2) / 2, and the batch has exactly the requested size."""
+    m = _two_masks()
+    yx = sample_labelled_pixels(m, 20001, torch.Generator().manual_seed(0), "mixed")
+    assert yx.shape == (20001, 2)
+    labels = m[yx[:, 0], yx[:, 1]]
+    assert bool((labels > 0).all())
+    assert float((labels == 3).float().mean()) == pytest.approx((16 / 1216 + 0.5) / 2, abs=0.01)
+
+
+@pytest.mark.parametrize("mode", ["pixels", "masks", "mixed"])
+def test_an_unlabelled_image_gives_no_instance_rays(mode):
+    assert sample_labelled_pixels(torch.zeros(4, 4, dtype=torch.int16), 8, torch.Generator(), mode) is None
 
 
 # ---------------------------------------------------------------------- the real datamanager
