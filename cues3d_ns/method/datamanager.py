@@ -92,8 +92,10 @@ class Cues3DDataManagerConfig(VanillaDataManagerConfig):
     """Dataparser (nerfstudio-data by default; colmap etc. work too); the default holds out 20 % of frames at equal intervals for evaluation (paper 4.1)."""
     instance_rays_per_batch: int = 4096
     """Phase 1: labelled pixels drawn from one image per step for the Hungarian loss (authors: as many as RGB rays)."""
-    instance_sampling: Literal["pixels", "masks", "mixed"] = "pixels"
-    """Phase 1: draw the instance rays uniformly over labelled pixels (authors), uniformly over masks then pixels, or half each (mixed)."""
+    # Beyond the authors' sampler (README "Small objects"): with 'pixels' a 30-pixel mask gets ~1 of 512 rays, so the
+    # Hungarian term (a cost per mask) barely sees it; 'masks' alone starves the large masks.
+    instance_sampling: Literal["pixels", "masks", "mixed"] = "mixed"
+    """Phase 1: draw the instance rays uniformly over labelled pixels (pixels, the authors'), uniformly over masks then pixels (masks), or half each (mixed)."""
     instance_key: str = label_io.INSTANCE_KEY
     """transforms.json frame key naming a frame's instance mask file."""
     instance_dir: str = label_io.INSTANCE_DIR
