@@ -177,11 +177,21 @@ def mask_crops(
 ) -> List[Tuple[int, np.ndarray]]:
     """Square crops of every mask, in increasing instance ID: ``[(instance_id, (S, S, 3) uint8), ...]``.
 
-    The crop is the mask's bounding box (grown by ``margin`` × its longer side on every side, within the image).
-    Pixels outside the mask are replaced so that CLIP classifies the object, not what surrounds it:
-    ``"grey"`` (default) fills them with CLIP's mean colour, ``"blur"`` with a strong blur of the image (keeps some
-    context), ``"keep"`` leaves them. The box is then padded to a square with the mean grey, centred, so CLIP's
-    resize + centre-crop neither distorts nor cuts the object.
+    The crop is the mask's bounding box, grown on every side and clipped to the image. Pixels outside the mask are
+    replaced so that CLIP classifies the object, not what surrounds it. The box is then padded to a square with the
+    mean grey, centred, so CLIP's resize + centre-crop neither distorts nor cuts the object.
+
+    Args:
+        image: (H, W, 3) uint8 RGB image.
+        instance_map: (H, W) int instance map of the same view, 0 = no instance.
+        min_area: masks with fewer pixels are skipped.
+        background: what replaces the pixels outside the mask: ``"grey"`` (default) CLIP's mean colour, ``"blur"`` a
+            strong blur of the image (keeps some context), ``"keep"`` leaves them.
+        margin: the box grows by ``margin`` × its longer side on every side (within the image).
+
+    Raises:
+        ValueError: the image is not (H, W, 3) uint8, the map's shape differs from the image's, or ``background`` is
+            unknown.
     """
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
@@ -253,7 +263,17 @@ def _embed_dim(model) -> int:
 
 def similarity_scores(model, image_emb: torch.Tensor, text_emb: torch.Tensor, similarity: Similarity = "softmax"):
     """(K, P) scores of normalised image vs. text embeddings: cosines, or their softmax over the P prompts with
-    CLIP's logit scale (its zero-shot class probability; see the module docstring)."""
+    CLIP's logit scale (its zero-shot class probability; see the module docstring).
+
+    Args:
+        model: the CLIP model; only its ``logit_scale`` is used (for ``"softmax"``, clamped at 100 as in training).
+        image_emb: (K, D) L2-normalised image embeddings.
+        text_emb: (P, D) L2-normalised text embeddings.
+        similarity: ``"softmax"`` (probability over the prompts) or ``"cosine"``.
+
+    Raises:
+        ValueError: ``similarity`` is neither ``"softmax"`` nor ``"cosine"``.
+    """
     cos = image_emb @ text_emb.T
     if similarity == "cosine":
         return cos
@@ -305,8 +325,24 @@ def extract_mask_features(
     batch_size: int = 64,
     progress: Optional[Callable[[Iterable], Iterable]] = None,
 ) -> MaskFeatures:
-    """Crop (:func:`mask_crops`) and encode every mask of every view. Images are (H, W, 3) uint8 RGB; the maps are
-    the corrected instance maps M̃_n. Iterables are consumed lazily, so views can be rendered/loaded on the fly."""
+    """Crop (:func:`mask_crops`) and encode every mask of every view.
+
+    Iterables are consumed lazily, so views can be rendered/loaded on the fly.
+
+    Args:
+        clip: the loaded CLIP model (:func:`load_clip`).
+        images: per view, the (H, W, 3) uint8 RGB image.
+        instance_maps: per view, the corrected instance map M̃_n, (H, W) int, 0 = none.
+        min_area: masks with fewer pixels are not encoded.
+        background: fill of the pixels outside the mask (see :func:`mask_crops`).
+        margin: box growth as a fraction of its longer side (see :func:`mask_crops`).
+        batch_size: crops per CLIP forward pass.
+        progress: optional wrapper of the (image, map) iterable, e.g. a progress bar.
+
+    Returns:
+        One entry per kept (view, instance) mask: the view index n, the instance ID and the embedding; empty arrays
+        (with the model's embedding width) when no view has a mask.
+    """
     pairs = zip(images, instance_maps)
     views, insts, embs = [], [], []
     for n, (image, inst) in enumerate(progress(pairs) if progress is not None else pairs):
@@ -328,8 +364,16 @@ def votes_from_scores(
 ) -> np.ndarray:
     """(K+1, C) int64 votes: each mask (row of ``scores``) votes for its best prompt's class if its score ≥ threshold.
 
-    ``instance_ids`` holds each mask's instance; a mask is one (view, instance) pair, so this is one vote per
-    instance per view, as in :func:`cues3d_ns.core.semantics.voting_matrix`.
+    A mask is one (view, instance) pair, so this is one vote per instance per view, as in
+    :func:`cues3d_ns.core.semantics.voting_matrix`. Ties go to the first prompt, i.e. the smaller class ID.
+
+    Args:
+        instance_ids: (M,) the instance of each mask.
+        scores: (M, P) per mask, the score of each prompt (:func:`similarity_scores`).
+        class_ids: (P,) the class ID of each prompt.
+        num_instances: K, the largest instance ID.
+        num_classes: C, the number of classes including class 0.
+        threshold: a mask whose best score is below this casts no vote.
     """
     votes = np.zeros((num_instances + 1, num_classes), np.int64)
     if len(scores) == 0:
@@ -389,6 +433,10 @@ def instance_embeddings(features: MaskFeatures, num_instances: Optional[int] = N
 
     Rows of instance 0 and of instances with no mask are zero. The mean is not re-normalised (its norm says how
     consistent the views were); :func:`rank_instances` normalises.
+
+    Args:
+        features: the mask embeddings (:func:`extract_mask_features`).
+        num_instances: K; None = the largest instance ID in ``features``.
     """
     k = int(num_instances if num_instances is not None else features.instance.max(initial=0))
     dim = features.embeddings.shape[1]
@@ -403,8 +451,14 @@ def rank_instances(
 ) -> np.ndarray:
     """(K+1,) float32 cosine similarity between a text query and every instance feature; index = instance ID.
 
-    The query is wrapped in ``template`` (``{name}`` field; None = use the text as is). Instance 0 and instances
-    without a feature score ``-inf`` so they sort last: ``np.argsort(-scores)`` is the ranking.
+    Instance 0 and instances without a feature score ``-inf`` so they sort last: ``np.argsort(-scores)`` is the
+    ranking.
+
+    Args:
+        text: the query, e.g. ``"chair"``.
+        clip: the loaded CLIP model (:func:`load_clip`).
+        embeddings: (K+1, D) instance features (:func:`instance_embeddings`); need not be normalised.
+        template: prompt with a ``{name}`` field the query is put into; None = use the text as is.
     """
     prompt = template.format(name=text) if template else text
     query = encode_texts(clip.model, clip.tokenizer, [prompt])[0].cpu().numpy().astype(np.float64)

@@ -366,9 +366,18 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Down-sample a point cloud to one representative per occupied voxel.
 
     The representative is the mean of the points inside the voxel -- the same representative
-    :func:`disambiguate` uses.  Voxels are ``floor(p / voxel_size)``; non-finite points are
-    dropped.  Returns an ``(M, 3)`` array of the input's float dtype, ordered by voxel index
-    (x-major, then y, then z), so the output is deterministic.
+    :func:`disambiguate` uses.  Non-finite points are dropped.
+
+    Args:
+        points: (N, 3) point cloud.
+        voxel_size: voxel edge, in the units of ``points``; voxels are ``floor(p / voxel_size)``.
+
+    Returns:
+        An ``(M, 3)`` array of the input's float dtype, ordered by voxel index (x-major, then y, then z), so the output
+        is deterministic.
+
+    Raises:
+        ValueError: ``voxel_size`` is not > 0.
     """
     if not voxel_size > 0:
         raise ValueError("voxel_size must be > 0")

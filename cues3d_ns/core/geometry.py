@@ -45,9 +45,15 @@ def visible_pixels(points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float,
                    depth: np.ndarray, tolerance: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which points a pinhole view sees, and at which pixel: (point index, row, column) arrays.
 
-    ``c2w`` is nerfstudio's (3, 4) camera-to-world (OpenGL: x right, y up, looking along -z); ``depth`` the
-    rendered distance along each pixel's unit ray. A point is seen when it is in front of the camera, inside the
-    image and within ``tolerance`` of the rendered depth; a point behind the rendered surface is occluded.
+    A point is seen when it is in front of the camera, inside the image and within ``tolerance`` of the rendered
+    depth; a point behind the rendered surface is occluded.
+
+    Args:
+        points: (N, 3) points in the frame of ``c2w``.
+        c2w: nerfstudio's (3, 4) camera-to-world (OpenGL: x right, y up, looking along -z).
+        intrinsics: (fx, fy, cx, cy) in pixels.
+        depth: (H, W) rendered distance along each pixel's unit ray (not z-depth).
+        tolerance: largest allowed difference between a point's distance and the rendered depth, same units.
     """
     fx, fy, cx, cy = intrinsics
     r, t = c2w[:3, :3].astype(np.float64), c2w[:3, 3].astype(np.float64)
@@ -79,8 +85,17 @@ def instance_scores(instance: np.ndarray, confidence: np.ndarray) -> Tuple[np.nd
 def row_majority(rows: np.ndarray, labels: np.ndarray, num_rows: int, weights: Optional[np.ndarray] = None):
     """Per row (0..num_rows-1) the most frequent label among its (row, label) pairs, ties to the smaller label.
 
-    Returns (winner, count, weight_sum, total) per row; rows without pairs get winner -1. 1D keys only (numpy's
-    ``unique(axis=0)`` is two orders of magnitude slower on millions of pairs).
+    1D keys only (numpy's ``unique(axis=0)`` is two orders of magnitude slower on millions of pairs).
+
+    Args:
+        rows: (P,) int row of each pair, in 0..num_rows-1.
+        labels: (P,) int label of each pair.
+        num_rows: the number of rows.
+        weights: optional (P,) weight of each pair, summed for the winning label (``weight_sum``).
+
+    Returns:
+        (winner, count, weight_sum, total) per row: the winning label (-1 for rows without pairs), its pair count,
+        the weight sum of its pairs (0 without ``weights``), and the row's number of pairs.
     """
     rows = np.asarray(rows, dtype=np.int64)
     labels = np.asarray(labels, dtype=np.int64)

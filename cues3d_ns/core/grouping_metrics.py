@@ -38,9 +38,17 @@ def _check(labels_true, labels_pred) -> Tuple[np.ndarray, np.ndarray]:
 def contingency_table(labels_true, labels_pred):
     """Sparse contingency table.
 
-    Returns ``(rows, cols, counts, n_true, n_pred)``: the non-zero cells ``counts[k]`` at
-    ``(rows[k], cols[k])`` over the factorized true/pred labels, and the number of distinct true
-    and predicted labels.
+    Args:
+        labels_true: (n,) true labels, any hashable-by-numpy values (e.g. object IDs).
+        labels_pred: (n,) predicted labels of the same elements.
+
+    Returns:
+        ``(rows, cols, counts, n_true, n_pred)``: the non-zero cells ``counts[k]`` at
+        ``(rows[k], cols[k])`` over the factorized true/pred labels, and the number of distinct true
+        and predicted labels.
+
+    Raises:
+        ValueError: the two arrays differ in length.
     """
     t, p = _check(labels_true, labels_pred)
     if t.shape[0] == 0:
@@ -76,6 +84,10 @@ def adjusted_rand_score(labels_true, labels_pred) -> float:
 
     and 1.0 when ``fn == fp == 0`` (identical partitions, including empty input, one cluster on
     both sides and all singletons on both sides).  Python integers avoid int64 overflow.
+
+    Args:
+        labels_true: (n,) true cluster labels.
+        labels_pred: (n,) predicted cluster labels of the same elements.
     """
     rows, cols, counts, n_true, n_pred = contingency_table(labels_true, labels_pred)
     if counts.size == 0:
@@ -110,6 +122,10 @@ def normalized_mutual_info_score(labels_true, labels_pred) -> float:
     ``NMI = MI / ((H(true) + H(pred)) / 2)`` with natural logs, where
     ``MI = sum_ij (n_ij / n) log(n n_ij / (a_i b_j))``.  Like scikit-learn: 1.0 when both sides
     have one cluster (or the input is empty), 0.0 when MI is 0 otherwise.
+
+    Args:
+        labels_true: (n,) true cluster labels.
+        labels_pred: (n,) predicted cluster labels of the same elements.
     """
     rows, cols, counts, n_true, n_pred = contingency_table(labels_true, labels_pred)
     if n_true == n_pred and n_true <= 1:
@@ -135,10 +151,14 @@ def normalized_mutual_info_score(labels_true, labels_pred) -> float:
 def grouping_scores(pred_ids, true_ids) -> Dict[str, float]:
     """Score a grouping of masks (``pred_ids``) against ground-truth objects (``true_ids``).
 
-    ``true_ids == -1`` marks masks without a known object; they count as one cluster "-1"
-    (see the module docstring).  Returns ``ari``, ``nmi`` and the counts ``num_masks``,
-    ``num_pred`` (distinct predicted IDs), ``num_true`` (distinct true labels, the "-1" cluster
-    included) and ``num_unknown`` (masks with true id -1).
+    Args:
+        pred_ids: (n,) predicted group ID of each mask.
+        true_ids: (n,) ground-truth object of each mask; -1 marks masks without a known object, which count as one
+            cluster "-1" (see the module docstring).
+
+    Returns:
+        ``ari``, ``nmi`` and the counts ``num_masks``, ``num_pred`` (distinct predicted IDs), ``num_true`` (distinct
+        true labels, the "-1" cluster included) and ``num_unknown`` (masks with true id -1).
     """
     t, p = _check(true_ids, pred_ids)
     return {

@@ -18,9 +18,17 @@ def majority_rendered_ids(mask_map: np.ndarray, rendered_ids: np.ndarray, ignore
                           empty: int = 0) -> np.ndarray:
     """For every mask t of ``mask_map`` (1..T), the rendered ID u with the largest overlap (paper Eq. 4).
 
-    Returns an array ``out`` of length T + 1 with ``out[t] = argmax_u |[M̄ = u] ∩ [M = t]|`` (ties → smaller u);
-    ``out[0] = 0``. With ``ignore_zero`` the value 0 of ``rendered_ids`` never wins (used to find a mask's
-    ground-truth object, where 0 is "unannotated"). Masks with no (counted) pixels get ``empty``.
+    Args:
+        mask_map: (H, W) int label map M of the segmenter's masks, 0 = no mask.
+        rendered_ids: (H, W) int map of the same view with the IDs to vote for (the rendered M̄, or a ground-truth
+            instance map).
+        ignore_zero: the value 0 of ``rendered_ids`` never wins (used to find a mask's ground-truth object, where 0 is
+            "unannotated").
+        empty: the value of masks with no (counted) pixels.
+
+    Returns:
+        An int64 array ``out`` of length T + 1 with ``out[t] = argmax_u |[M̄ = u] ∩ [M = t]|`` (ties → smaller u);
+        ``out[0] = 0``.
     """
     t = mask_map.ravel().astype(np.int64)
     u = rendered_ids.ravel().astype(np.int64)
@@ -40,6 +48,14 @@ def mask_gt_objects(masks: "MaskSet", mask_maps: Sequence[np.ndarray], gt_maps: 
 
     Used to score the grouping before/after disambiguation with ARI/NMI (paper Tab. 7); -1 masks form one
     cluster in :func:`cues3d_ns.core.grouping_metrics.grouping_scores`.
+
+    Args:
+        masks: the masks, each with its frame and its ID in that frame's label map.
+        mask_maps: per training view, the (H, W) int mask label map (0 = no mask).
+        gt_maps: per training view, the (H, W) int ground-truth instance map (0 = unannotated).
+
+    Returns:
+        (len(masks),) int64 ground-truth instance ID of each mask, -1 where it covers no annotated pixel.
     """
     lut = {}
     out = np.full(len(masks), -1, dtype=np.int64)
@@ -114,9 +130,19 @@ def corrected_maps(
 ) -> Tuple[List[np.ndarray], dict]:
     """Rewrite the per-image maps into M̃ with globally unique IDs 1..K, K <= ``max_instances``.
 
-    Instances are numbered by decreasing total pixel area over all views, and only the ``max_instances`` largest
-    are kept (the others' pixels become 0, i.e. unlabeled), because the field has only U - 1 non-empty slots.
+    Instances are numbered by decreasing total pixel area over all views (ties by ID), and only the ``max_instances``
+    largest are kept (the others' pixels become 0, i.e. unlabeled), because the field has only U - 1 non-empty slots.
     Masks that were not in ``masks`` (no valid pixel) also become 0.
+
+    Args:
+        mask_maps: per training view, the (H, W) int mask label map (0 = no mask).
+        masks: the masks that have 3D points, with frame, mask ID and pixel area.
+        new_ids: (len(masks),) the ID of each mask after disambiguation; masks with equal IDs are one instance.
+        max_instances: the most instances kept.
+
+    Returns:
+        The corrected int16 maps, one per view, and a stats dict with ``instances`` (kept), ``instances_before_cap``
+        and ``instances_dropped``.
     """
     new_ids = np.asarray(new_ids, dtype=np.int64)
     areas = np.asarray(masks.area, dtype=np.int64)
@@ -156,6 +182,10 @@ def drop_small_pieces(mask_map: np.ndarray, min_pixels: int) -> np.ndarray:
     A segmenter's mask often has specks far from its body (another object seen through a gap, a reflection);
     back-projected they land elsewhere in 3D and spoil the mask's overlap with its other views. The authors drop
     pieces under 50 pixels (at 640x480) before back-projection.
+
+    Args:
+        mask_map: (H, W) int label map, 0 = no mask; not modified (a copy is returned).
+        min_pixels: pieces with fewer pixels are dropped; <= 1 keeps everything.
     """
     import cv2
 
@@ -174,9 +204,15 @@ def drop_small_pieces(mask_map: np.ndarray, min_pixels: int) -> np.ndarray:
 
 
 def erode_masks(mask_map: np.ndarray, pixels: int) -> np.ndarray:
-    """``mask_map`` with each mask shrunk by ``pixels``: a pixel keeps its ID only if every pixel within
-    ``pixels`` (Chebyshev distance) has the same ID. Mask boundaries are where the depth of a pixel most often
-    belongs to the object behind."""
+    """``mask_map`` with each mask shrunk by ``pixels``.
+
+    A pixel keeps its ID only if every pixel within ``pixels`` (Chebyshev distance) has the same ID; the others become
+    0. Mask boundaries are where the depth of a pixel most often belongs to the object behind.
+
+    Args:
+        mask_map: (H, W) int label map, 0 = no mask (IDs must fit in uint16); not modified.
+        pixels: erosion radius in pixels; <= 0 returns a copy unchanged.
+    """
     import cv2
 
     if pixels <= 0:
@@ -189,9 +225,18 @@ def erode_masks(mask_map: np.ndarray, pixels: int) -> np.ndarray:
 
 def usable_depth(accumulation: np.ndarray, depth: np.ndarray, expected_depth: np.ndarray, min_accumulation: float,
                  max_depth_gap: float = 0.0) -> np.ndarray:
-    """Pixels whose rendered depth is a surface: opacity ≥ ``min_accumulation`` and, when ``max_depth_gap`` > 0,
-    median and expected depth within ``max_depth_gap`` of each other (they disagree where a ray's weight is split
-    between a surface and a floater or the background, so neither depth is the surface)."""
+    """(H, W) bool mask of the pixels whose rendered depth is a surface.
+
+    Median and expected depth disagree where a ray's weight is split between a surface and a floater or the
+    background, so neither depth is the surface.
+
+    Args:
+        accumulation: (H, W) rendered opacity.
+        depth: (H, W) rendered median depth.
+        expected_depth: (H, W) rendered expected depth, same units as ``depth``.
+        min_accumulation: pixels need opacity ≥ this.
+        max_depth_gap: when > 0, pixels also need ``|depth - expected_depth|`` ≤ this (depth units); 0 = no check.
+    """
     keep = accumulation >= min_accumulation
     if max_depth_gap > 0:
         keep &= np.abs(depth - expected_depth) <= max_depth_gap

@@ -319,12 +319,19 @@ def scannet_instance_ap_scenes(
 ) -> dict:
     """ScanNet-benchmark AP over several scenes, pooled the way the benchmark pools them.
 
-    Each scene is a mapping with keys ``gt_labels``, ``pred_masks``, ``pred_scores`` and (for
-    ``class_agnostic=False``) ``pred_classes`` -- the arguments of :func:`scannet_instance_ap`.
     True/false positives of all scenes enter one precision-recall curve per class and threshold,
-    so the result is *not* the mean of per-scene APs.  ``valid_class_ids`` defaults to every
-    non-zero class present in any scene's GT.  Returns the same dictionary as
-    :func:`scannet_instance_ap`.
+    so the result is *not* the mean of per-scene APs.
+
+    Args:
+        scenes: one mapping per scene with keys ``gt_labels``, ``pred_masks``, ``pred_scores`` and (for
+            ``class_agnostic=False``) ``pred_classes`` -- the arguments of :func:`scannet_instance_ap`.
+        valid_class_ids: the evaluated classes; default: every non-zero class present in any scene's GT.
+        class_agnostic: all GT instances and predictions get one label ("object").
+        min_region_size: predictions and GT with fewer points are skipped (benchmark: 100).
+        overlaps: IoU thresholds; default :data:`SCANNET_OVERLAPS`.
+
+    Returns:
+        The same dictionary as :func:`scannet_instance_ap`.
     """
     overlaps = SCANNET_OVERLAPS if overlaps is None else np.asarray(overlaps, dtype=np.float64).reshape(-1)
     if valid_class_ids is None:
@@ -629,11 +636,19 @@ def panoptic_quality_scene(
 def confusion_matrix(pred: np.ndarray, gt: np.ndarray, num_classes: int, ignore: Optional[int] = 0) -> np.ndarray:
     """(num_classes, num_classes) int64 counts, rows = GT class, columns = predicted class.
 
-    Elements whose GT is ``ignore`` are left out (pass ``None`` to keep all); a prediction of the
-    ``ignore`` class on an evaluated element is an ordinary miss (column ``ignore``).  Accumulate
-    one matrix over all evaluated pixels (2D) or points (3D) of a scene/dataset by summing -- the
-    scores are computed once from the total, not averaged per frame.  Labels outside
-    ``[0, num_classes)`` raise ``ValueError`` (map "no prediction" to a class first).
+    Accumulate one matrix over all evaluated pixels (2D) or points (3D) of a scene/dataset by summing -- the
+    scores are computed once from the total, not averaged per frame.
+
+    Args:
+        pred: predicted class per element (any shape; flattened).
+        gt: GT class per element, same number of elements as ``pred``.
+        num_classes: the number of classes; labels must lie in ``[0, num_classes)``.
+        ignore: elements whose GT is this class are left out (``None`` keeps all); a prediction of the
+            ``ignore`` class on an evaluated element is an ordinary miss (column ``ignore``).
+
+    Raises:
+        ValueError: ``pred`` and ``gt`` differ in size, or a kept label is outside ``[0, num_classes)`` (map "no
+            prediction" to a class first).
     """
     p = np.asarray(pred).reshape(-1).astype(np.int64)
     g = np.asarray(gt).reshape(-1).astype(np.int64)
@@ -655,8 +670,18 @@ def semantic_scores(conf: np.ndarray, ignore: Optional[int] = 0) -> dict:
     over the classes present in the GT (row sum > 0), excluding ``ignore`` -- the reference-notes
     protocol.  (Panoptic Lifting's own ``calculate_miou`` instead averages over classes present on
     either side minus rarely seen ones; the paper follows the notes here.)  Classes absent from the
-    GT get NaN per-class values.  Also returns the overall accuracy ``oacc`` (trace / total over
-    evaluated GT rows).
+    GT get NaN per-class values.
+
+    Args:
+        conf: (C, C) confusion matrix (:func:`confusion_matrix`, summed).
+        ignore: class left out of the means (None: none).
+
+    Returns:
+        ``miou``, ``macc``, the overall accuracy ``oacc`` (trace / total over evaluated GT rows), and the
+        per-class arrays ``iou``, ``acc`` and ``present`` (the classes the means run over).
+
+    Raises:
+        ValueError: ``conf`` is not a square matrix.
     """
     conf = np.asarray(conf, dtype=np.float64)
     if conf.ndim != 2 or conf.shape[0] != conf.shape[1]:
@@ -687,12 +712,21 @@ def per_class_iou_table(conf: np.ndarray, conf_input: Optional[np.ndarray] = Non
                         names: Optional[Mapping[int, str]] = None, ignore: Optional[int] = 0) -> dict:
     """Per-class IoU of a prediction and, optionally, of a second one scored on the same pixels (the input maps).
 
-    ``conf`` and ``conf_input`` are accumulated :func:`confusion_matrix` results (rows GT, columns
-    prediction) over the *same* evaluated pixels.  A row per class present in the GT (row sum > 0,
-    ``ignore`` left out), keyed by ``names[class]`` (default: the id as a string), in class-id order:
-    ``{"class_id", "gt_pixels", "iou", "iou_input", "iou_delta"}`` (``iou - iou_input``; the two
-    input keys only with ``conf_input``).  Also ``miou`` / ``miou_input`` -- the means of those rows,
-    i.e. exactly :func:`semantic_scores`' ``miou`` of each matrix.
+    Args:
+        conf: accumulated :func:`confusion_matrix` (rows GT, columns prediction).
+        conf_input: optional second matrix over the *same* evaluated pixels (e.g. of the input maps).
+        names: class id → name for the row keys (default: the id as a string).
+        ignore: class left out (as in :func:`semantic_scores`).
+
+    Returns:
+        ``{"miou", "per_class"}`` (plus ``miou_input`` with ``conf_input``): ``per_class`` has a row per class
+        present in the GT (row sum > 0, ``ignore`` left out), keyed by name, in class-id order:
+        ``{"class_id", "gt_pixels", "iou", "iou_input", "iou_delta"}`` (``iou - iou_input``; the two
+        input keys only with ``conf_input``). ``miou`` / ``miou_input`` are the means of those rows,
+        i.e. exactly :func:`semantic_scores`' ``miou`` of each matrix.
+
+    Raises:
+        ValueError: the two matrices differ in shape or in their GT row sums.
     """
     conf = np.asarray(conf, dtype=np.int64)
     sc = semantic_scores(conf, ignore=ignore)

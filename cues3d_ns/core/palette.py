@@ -12,6 +12,9 @@ def instance_palette(num_ids: int) -> np.ndarray:
 
     Hues step by the golden ratio so neighbouring IDs get clearly different colours; saturation and value cycle
     a little so that more than a dozen IDs stay distinguishable.
+
+    Args:
+        num_ids: the number of IDs, 0 included (K+1 for instances 1..K).
     """
     colors = np.zeros((num_ids, 3), dtype=np.float32)
     for i in range(1, num_ids):

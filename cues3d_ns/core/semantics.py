@@ -89,6 +89,21 @@ def view_votes(
     An instance votes for the class it overlaps most in this view (``rule="overlap"``, the paper's), or of highest
     IoU with it (``rule="iou"``); ties → smaller class ID. Pixels of ``ignore_class`` do not count (neither in
     the overlaps nor in the IoU's union), so an instance seen only over ignored pixels casts no vote.
+
+    Args:
+        instance_map: the view's corrected instance map M̃_n (IDs 0..num_instances, 0 = none).
+        sem_map: the view's 2D semantic map S_n (classes 0..num_classes-1), same shape as ``instance_map``.
+        num_instances: K, the largest instance ID.
+        num_classes: C, the number of classes including class 0.
+        ignore_class: the class whose pixels never count (None: every class counts).
+        view: the view's index, only for error messages.
+        rule: ``overlap`` (paper) or ``iou``.
+
+    Returns:
+        (voters, classes): the sorted IDs of the instances that vote and, aligned, the class each votes for.
+
+    Raises:
+        ValueError: unknown ``rule``, maps of different shapes, or IDs outside 0..num_instances / 0..num_classes-1.
     """
     if rule not in VOTE_RULES:
         raise ValueError(f"vote rule {rule!r}: expected one of {', '.join(VOTE_RULES)}")
@@ -168,6 +183,10 @@ def stuff_class_ids(class_names: Sequence[str], stuff_names: Iterable[str] = DEF
     """IDs of the classes whose name is a stuff name (case/whitespace-insensitive); absent names are skipped.
 
     Class 0 ("unlabeled") is never stuff.
+
+    Args:
+        class_names: the class list, index = class ID.
+        stuff_names: the names that count as stuff (default: wall, floor, ceiling).
     """
     wanted = {s.strip().lower() for s in stuff_names}
     return [i for i, name in enumerate(class_names) if i > 0 and name.strip().lower() in wanted]
@@ -193,6 +212,14 @@ def panoptic_map(
     * pixels of no instance, or of an instance that got no class: class 0 and ``pan_inst`` 0 (void).
 
     :func:`panoptic_segment_ids` folds the pair into one segment-ID map if a single channel is needed.
+
+    Args:
+        instance_map: int instance map (0 = none).
+        inst_classes: (K+1,) class of each instance ID (:func:`instance_classes`).
+        stuff_ids: the stuff class IDs (:func:`stuff_class_ids`).
+
+    Raises:
+        ValueError: ``instance_map`` has IDs outside ``inst_classes``.
     """
     sem = semantic_map(instance_map, inst_classes)
     inst = np.asarray(instance_map).astype(np.int64, copy=False)
@@ -207,7 +234,14 @@ def panoptic_segment_ids(
 ) -> np.ndarray:
     """One int64 segment ID per pixel: ``class * label_divisor + instance`` (stuff: ``class * label_divisor``).
 
-    Requires instance IDs < ``label_divisor`` so that the class can be recovered (``id // label_divisor``).
+    Args:
+        sem: int class map.
+        pan_inst: panoptic instance map of the same shape (:func:`panoptic_map`; 0 for stuff and void).
+        label_divisor: the multiplier of the class.
+
+    Raises:
+        ValueError: an instance ID is ≥ ``label_divisor``, so the class could not be recovered
+            (``id // label_divisor``).
     """
     pan_inst = np.asarray(pan_inst, dtype=np.int64)
     if pan_inst.size and pan_inst.max() >= label_divisor:
@@ -221,6 +255,9 @@ def semantic_palette(num_classes: int) -> np.ndarray:
 
     Hues step by the golden ratio like :func:`cues3d_ns.core.palette.instance_palette`, but from another start and with
     a softer saturation, so a class colour is rarely mistaken for an instance colour in panoptic renders.
+
+    Args:
+        num_classes: C, the number of classes including class 0.
     """
     colors = np.zeros((max(num_classes, 0), 3), dtype=np.float32)
     for c in range(1, num_classes):
@@ -243,7 +280,14 @@ def colorize_panoptic(
     sem: np.ndarray, pan_inst: np.ndarray, num_classes: Optional[int] = None, num_instances: Optional[int] = None
 ) -> np.ndarray:
     """uint8 RGB of a panoptic pair: things in their instance colour (same as instance renders), stuff and void in
-    their class colour (void = black)."""
+    their class colour (void = black).
+
+    Args:
+        sem: int class map.
+        pan_inst: panoptic instance map of the same shape (:func:`panoptic_map`; > 0 = thing).
+        num_classes: size of the class palette; None = the largest class in ``sem`` + 1.
+        num_instances: K, so that instance colours match renders with the same K; None = from ``pan_inst``.
+    """
     stuff_rgb = colorize_semantic(sem, num_classes)
     pan_inst = np.asarray(pan_inst)
     thing_rgb = colorize_ids(pan_inst, None if num_instances is None else num_instances + 1)

@@ -51,7 +51,11 @@ def vertex_normals(xyz: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
     The C++ blends face normals in one by one (``lerp(n, face_n, 1 / (count + 1))``), which is the running mean;
     it is not re-normalised. A degenerate face has a NaN normal there, and so do its vertices; we keep that (such
-    vertices then only join segments in the small-segment pass), as the C++ does.
+    vertices then only join segments in the small-segment pass), as the C++ does. Vertices of no face get 0.
+
+    Args:
+        xyz: (V, 3) vertex positions.
+        triangles: (F, 3) int vertex indices of each face.
     """
     p = np.asarray(xyz, dtype=np.float32)
     tri = np.asarray(triangles, dtype=np.int64)
@@ -140,6 +144,16 @@ def pool_labels(labels: np.ndarray, superpoints: np.ndarray) -> np.ndarray:
 
     Unlabelled vertices (0) do not vote, so a superpoint that is partly seen is filled by what was seen; a superpoint
     with no labelled vertex stays 0.
+
+    Args:
+        labels: (V,) int label per vertex, 0 = unlabelled.
+        superpoints: (V,) superpoint ID per vertex (any ints).
+
+    Returns:
+        (V,) int64 pooled label per vertex.
+
+    Raises:
+        ValueError: the two arrays differ in length.
     """
     labels = np.asarray(labels).reshape(-1).astype(np.int64)
     sp = np.asarray(superpoints).reshape(-1).astype(np.int64)
