@@ -42,6 +42,17 @@ def write_scannet_predictions(folder: Path, scene: str, instance: np.ndarray, in
 
     ``folder/<scene>.txt`` has one line per instance, ``pred_mask/<scene>_<k>.txt <label id> <confidence>``, and
     each ``pred_mask`` file has one 0/1 per vertex (in the order of the evaluated point cloud).
+
+    Args:
+        folder: the output folder (created if missing).
+        scene: the scene name used in the file names.
+        instance: (P,) instance ID per vertex of the evaluated point cloud.
+        instance_ids: the instances to write, one mask file each, in this order.
+        instance_scores: the confidence of each of ``instance_ids``.
+        instance_labels: the benchmark label id of each of ``instance_ids`` (:func:`benchmark_label_ids`).
+
+    Returns:
+        The path of ``<scene>.txt``.
     """
     folder = Path(folder)
     (folder / "pred_mask").mkdir(parents=True, exist_ok=True)
@@ -61,10 +72,21 @@ BENCHMARK_ID_KEY = "benchmark_id"  # gt/classes.json: the class's id in the benc
 def benchmark_label_ids(class_ids: np.ndarray, classes_json: Path,
                         class_names: Optional[Sequence[str]] = None) -> Tuple[np.ndarray, Optional[str]]:
     """Our class ids -> the benchmark's label ids (NYU40 ids for ScanNet v2, the ScanNet200 ids), as the official
-    ScanNet evaluator expects in ``<scene>.txt``. Returns (ids, note): ``note`` says why ids were left as they
-    are (no classes.json, or no ``benchmark_id`` in it); a class name that disagrees with the run's is an error.
+    ScanNet evaluator expects in ``<scene>.txt``.
 
     Our id 0 ("unlabeled") and classes without a benchmark id map to 0, which the evaluator skips.
+
+    Args:
+        class_ids: the run's class ids to map.
+        classes_json: the scene's ``classes.json`` (entries with ``id``, ``name`` and ``benchmark_id``).
+        class_names: the run's class list; when given, each name must match ``classes.json``'s for that id.
+
+    Returns:
+        (ids, note): ``note`` says why ids were left as they are (no classes.json, or no ``benchmark_id`` in it);
+        None when they were mapped.
+
+    Raises:
+        ValueError: ``classes.json`` is malformed, or a class name disagrees with the run's.
     """
     class_ids = np.asarray(class_ids, dtype=np.int64)
     path = Path(classes_json)

@@ -68,6 +68,18 @@ def resolve_label_paths(
     """The label file of every image: the frame's ``key`` if declared, else ``<scene>/<folder>/<stem>.png``.
 
     Matching is by image stem, which the layout already requires to be unique (``instances/<image stem>.png``).
+
+    Args:
+        data: the scene folder or its ``transforms.json``.
+        image_filenames: the images, in dataset order.
+        key: the ``transforms.json`` frame key that declares a label path (instance or semantic).
+        folder: the scene's label folder used when a frame declares none.
+
+    Returns:
+        One label path per image, in the order of ``image_filenames`` (not checked for existence).
+
+    Raises:
+        LabelDataError: two images share a stem.
     """
     stems = [Path(p).stem for p in image_filenames]
     if len(set(stems)) != len(stems):
@@ -109,6 +121,16 @@ def fit_to_camera(label: np.ndarray, height: int, width: int, path: Path, what: 
 
     A map of the image's own size passes through; a map at another resolution with the same aspect ratio (the
     images were downscaled, or the segmenter ran at a lower resolution) is resized; anything else is an error.
+
+    Args:
+        label: (h, w) int label map.
+        height: the camera's image height in pixels.
+        width: the camera's image width in pixels.
+        path: the label file, for the error message.
+        what: what the map is, for the error message.
+
+    Raises:
+        LabelDataError: the aspect ratios differ by more than one pixel of rounding.
     """
     h, w = label.shape
     if (h, w) == (height, width):
@@ -125,8 +147,15 @@ def fit_to_camera(label: np.ndarray, height: int, width: int, path: Path, what: 
 def compact_instance_ids(label: np.ndarray, max_ids: int) -> Tuple[np.ndarray, int]:
     """Renumber a per-image instance map to 1..T (largest mask first), keeping at most ``max_ids`` masks.
 
-    Returns the int16 compact map and the number of masks dropped (smallest first; their pixels become 0).
-    Ordering by area makes the result independent of the arbitrary IDs the segmenter chose.
+    Ordering by area (ties: increasing original ID) makes the result independent of the arbitrary IDs the segmenter
+    chose.
+
+    Args:
+        label: int instance map, 0 = no mask.
+        max_ids: the most masks kept.
+
+    Returns:
+        The int16 compact map and the number of masks dropped (smallest first; their pixels become 0).
     """
     ids, inverse, counts = np.unique(label.ravel(), return_inverse=True, return_counts=True)
     is_mask = ids != 0

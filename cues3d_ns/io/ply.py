@@ -27,9 +27,17 @@ _PLY_TYPES = {
 def parse_ply_header(path: Path, data: bytes) -> Tuple[str, List[Tuple[str, int, List[Tuple]]], int]:
     """(format, elements, offset of the body) of a PLY file's bytes.
 
-    Each element is ``(name, count, properties)``; a scalar property is ``(name, type)``, a list property
-    ``("list", count type, item type, name)``. Raises :class:`PlyError` naming ``path`` for a file that is not a
-    PLY, an unknown property type or an unsupported format.
+    Args:
+        path: the file, for error messages only.
+        data: the file's bytes.
+
+    Returns:
+        The format (``ascii``, ``binary_little_endian`` or ``binary_big_endian``), the elements in file order, each
+        ``(name, count, properties)`` with a scalar property as ``(name, type)`` and a list property as
+        ``("list", count type, item type, name)``, and the byte offset where the body starts.
+
+    Raises:
+        PlyError: naming ``path``, for a file that is not a PLY, an unknown property type or an unsupported format.
     """
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
@@ -62,6 +70,13 @@ def read_ply_vertices(path: Path) -> Dict[str, np.ndarray]:
 
     Faces and other elements after the vertices are ignored. Elements *before* the vertex element are skipped
     when they have only scalar properties (binary) or by line count (ascii).
+
+    Args:
+        path: the PLY file.
+
+    Raises:
+        PlyError: naming ``path``, for a malformed or truncated file, no vertex element, or list properties in (or,
+            binary, before) the vertex element.
     """
     path = Path(path)
     data = path.read_bytes()
@@ -138,8 +153,13 @@ def write_ply(path: Path, properties: Dict[str, np.ndarray]) -> None:
 def read_ply(path: Path) -> Dict[str, np.ndarray]:
     """Vertex properties of a PLY file (ascii or binary little/big endian) as a dict of arrays; faces ignored.
 
-    One reader for the whole package: it is :func:`read_ply_vertices` (raises :class:`PlyError` naming the file
-    on malformed input).
+    One reader for the whole package: it is :func:`read_ply_vertices`.
+
+    Args:
+        path: the PLY file.
+
+    Raises:
+        PlyError: naming the file, on malformed input.
     """
     return read_ply_vertices(path)
 

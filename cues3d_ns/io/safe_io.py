@@ -102,10 +102,20 @@ def atomic_write(path: PathLike, write: Callable[[Path], Any], what: str = "file
                  tmp_dir: Optional[PathLike] = None) -> Path:
     """Write ``path`` atomically: ``write(tmp)`` fills a temporary file, which then replaces ``path``.
 
-    ``write`` may return False (``cv2.imwrite``'s way of failing): that raises :class:`WriteError` naming ``path``,
-    like any exception from ``write`` does after the temporary file is removed; ``path`` is then unchanged.
-    ``tmp_dir`` puts the temporary file elsewhere on the same filesystem (default: ``path``'s folder; see
-    ``save_torch`` for why checkpoints need another one). Returns ``path``.
+    Args:
+        path: the destination; its folder is created if missing.
+        write: called with the temporary file's path; may return False (``cv2.imwrite``'s way of failing).
+        what: what is written, for error messages (e.g. "checkpoint").
+        tmp_dir: puts the temporary file elsewhere on the same filesystem (default: ``path``'s folder; see
+            ``save_torch`` for why checkpoints need another one); on another filesystem the write is retried
+            beside ``path``.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        WriteError: naming ``path``, when ``path`` is a folder, ``write`` raises or returns False, or nothing was
+            written; the temporary file is removed and ``path`` is then unchanged.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -218,7 +228,12 @@ def save_text_array(path: PathLike, array: np.ndarray, fmt: str = "%d", what: st
 def backup_once(path: PathLike) -> Optional[Path]:
     """Copy ``path`` to ``path.bak`` before it is replaced, unless a ``.bak`` exists (it holds the original).
 
-    Returns the backup's path (None when ``path`` does not exist)."""
+    Args:
+        path: the file about to be replaced.
+
+    Returns:
+        The backup's path (None when ``path`` does not exist).
+    """
     path = Path(path)
     if not path.exists():
         return None
@@ -231,7 +246,14 @@ def backup_once(path: PathLike) -> Optional[Path]:
 def replace_user_file(path: PathLike, text: str, what: str = "file") -> Optional[Path]:
     """Rewrite a file the user gave (e.g. transforms.json): ``.bak`` of the original first, then atomically.
 
-    Returns the backup's path (None when there was nothing to back up)."""
+    Args:
+        path: the file to rewrite.
+        text: its new content (written as UTF-8).
+        what: what the file is, for error messages.
+
+    Returns:
+        The backup's path (None when there was nothing to back up).
+    """
     path = Path(path)
     backup = backup_once(path)
     write_text(path, text, what)
@@ -259,7 +281,17 @@ def save_torch(path: PathLike, obj: Any, what: str = "checkpoint") -> Path:
 
     The temporary file goes into the *parent* of the checkpoint folder: nerfstudio lists ``nerfstudio_models/``
     and parses every name in it as ``step-N.ckpt`` (``eval_setup``, ``Trainer._load_checkpoint``), so a temporary
-    file left there by a kill would break ns-viewer / ns-render / resume. Same filesystem, so still atomic."""
+    file left there by a kill would break ns-viewer / ns-render / resume. Same filesystem, so still atomic.
+    Temporaries of this checkpoint left there by a killed earlier write are removed.
+
+    Args:
+        path: the checkpoint file, e.g. ``.../nerfstudio_models/step-000029999.ckpt``.
+        obj: what ``torch.save`` writes.
+        what: what is written, for error messages.
+
+    Returns:
+        ``path``.
+    """
     import torch
 
     path = Path(path)
@@ -298,9 +330,20 @@ def latest_loadable_checkpoint(folder: PathLike, warn: Optional[Callable[[str], 
                                map_location: str = "cpu") -> Tuple[Path, Dict[str, Any]]:
     """The newest checkpoint of ``folder`` that loads, and its state.
 
-    A checkpoint that does not load (truncated: a kill or a full disk during a non-atomic save) is skipped with
-    ``warn("... <file> ...")`` and the previous one is tried. Raises ``FileNotFoundError`` naming the folder when
-    none is left."""
+    A checkpoint that does not load (truncated: a kill or a full disk during a non-atomic save), or has no
+    ``pipeline`` entry, is skipped with ``warn("... <file> ...")`` and the previous one is tried.
+
+    Args:
+        folder: the checkpoint folder (``nerfstudio_models/``) with ``step-N.ckpt`` files.
+        warn: called with a message for every skipped checkpoint (default: the module logger's warning).
+        map_location: ``torch.load``'s device mapping.
+
+    Returns:
+        (path, state) of the newest loadable checkpoint.
+
+    Raises:
+        FileNotFoundError: naming the folder, when it has no checkpoint or none of them loads.
+    """
     warn = warn or LOGGER.warning
     paths = checkpoint_paths(folder)
     if not paths:
@@ -325,7 +368,17 @@ def edit_checkpoint(path: PathLike, pipeline_entries: Dict[str, Any]) -> Path:
 
     The one way our commands change a trained run's checkpoint (``cues3d vote`` stores its classes, ``cues3d
     query`` its instance features): a kill or a full disk at any moment leaves the previous content intact.
-    Raises :class:`WriteError` naming the file when it does not load. Returns ``path``."""
+
+    Args:
+        path: the checkpoint file.
+        pipeline_entries: key → value pairs to set in its ``pipeline`` state.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        WriteError: naming the file, when it does not load.
+    """
     path = Path(path)
     try:
         state = load_torch(path)
@@ -346,7 +399,11 @@ def leftover_temporaries(folder: PathLike) -> List[Path]:
 
 def checkpoint_is_complete(path: PathLike) -> bool:
     """Cheap test that a checkpoint was written to the end: torch.save writes a zip whose central directory comes
-    last, so a truncated file has none (reading it takes milliseconds, not a full load)."""
+    last, so a truncated file has none (reading it takes milliseconds, not a full load).
+
+    Args:
+        path: the checkpoint file; a missing or unreadable file is not complete.
+    """
     import zipfile
 
     try:

@@ -24,6 +24,13 @@ def read_mesh(path: Path) -> Tuple[np.ndarray, np.ndarray]:
 
     Faces must be triangles (ScanNet's, ScanNet++'s and Replica's meshes are); a mesh without faces is an error,
     because superpoints need the mesh's edges.
+
+    Args:
+        path: the PLY mesh.
+
+    Raises:
+        SuperpointError: the file is missing or malformed, has no (triangle) faces, or has elements other than
+            vertex before the faces.
     """
     path = Path(path)
     if not path.is_file():

@@ -55,8 +55,22 @@ def save_votes(
 ) -> Tuple[Path, Path]:
     """Write ``<path>.npz`` (arrays) and ``<path>.json`` (names, stuff, per-instance classes for humans).
 
-    ``path`` may be given with or without the ``.npz``/``.json`` suffix. Returns the two paths written. The .npz
-    holds plain arrays only (loads with ``allow_pickle=False``).
+    The .npz holds plain arrays only (loads with ``allow_pickle=False``): ``votes``, ``instance_classes``,
+    ``confidence`` and, if given, ``embeddings``.
+
+    Args:
+        path: the output path, with or without the ``.npz``/``.json`` suffix.
+        votes: (K+1, C) int vote matrix V.
+        class_names: the C class names, index = class ID.
+        stuff_ids: the stuff class IDs.
+        source: a note on where the votes came from, stored in the .json.
+        embeddings: optional (K+1, D) per-instance features, stored as float32.
+
+    Returns:
+        The two paths written, (npz, json).
+
+    Raises:
+        ValueError: ``votes`` is not 2D with one column per class name.
     """
     votes = np.asarray(votes, dtype=np.int64)
     if votes.ndim != 2 or votes.shape[1] != len(class_names):
