@@ -121,8 +121,15 @@ def check_scene_extent(camera_positions: np.ndarray, metres_per_unit: float, vox
                        match_distance: float) -> Optional[str]:
     """A warning (or None) when the camera path's extent in metres is implausible for the 3D-mask thresholds.
 
-    ``camera_positions`` are in the input's units (nerfstudio's rescaling undone); the extent is the diagonal of
-    their bounding box. The scene around the cameras is larger, but a room capture moves its camera by metres."""
+    The extent is the diagonal of the cameras' bounding box. The scene around the cameras is larger, but a room
+    capture moves its camera by metres.
+
+    Args:
+        camera_positions: (N, 3) camera centres in the input's units (nerfstudio's rescaling undone).
+        metres_per_unit: metres per input unit (``--pipeline.metres-per-unit``).
+        voxel_size: phase 2's voxel size in metres, quoted in the warning.
+        match_distance: phase 2's match distance in metres, quoted in the warning.
+    """
     pos = np.asarray(camera_positions, dtype=np.float64).reshape(-1, 3)
     extent = float(np.linalg.norm(pos.max(0) - pos.min(0))) * metres_per_unit if len(pos) else 0.0
     low, high = PLAUSIBLE_EXTENT_M
@@ -167,9 +174,20 @@ def check_class_names(classes_file: Path) -> List[str]:
 def check_semantics(data: Path, image_filenames: Sequence[Path], sizes: Sequence[Tuple[int, int]]) -> Optional[Dict]:
     """Validate the scene's semantic maps + classes.txt for every training frame (see the module docstring).
 
-    Returns None when the scene has no semantic maps (nothing will be voted with them), else a summary
-    ``{"frames", "classes", "classes_file", "warning"}``; ``warning`` is set when maps exist but ``classes.txt``
-    does not (the vote is then skipped, which a user should know before training, not after)."""
+    Args:
+        data: the scene folder or its ``transforms.json``.
+        image_filenames: the training images.
+        sizes: (height, width) of each training image, in the same order.
+
+    Returns:
+        None when the scene has no semantic maps (nothing will be voted with them), else a summary
+        ``{"frames", "classes", "classes_file", "warning"}``; ``warning`` is set when maps exist but ``classes.txt``
+        does not (the vote is then skipped, which a user should know before training, not after).
+
+    Raises:
+        LabelDataError: some training frames lack a semantic map while others have one, a map has a class index
+            beyond ``classes.txt``, or a map or ``classes.txt`` is invalid.
+    """
     paths, classes_file = semantic_inputs(data, image_filenames)
     present = [p for p in paths if p.is_file()]
     if not present:
@@ -208,8 +226,16 @@ def check_before_parsing(datamanager_config: Any) -> None:
 def check_training_inputs(pipeline: Any, mask_stats: Dict[str, int]) -> List[str]:
     """Every check that needs the parsed training set (cameras, masks, semantics, scale); returns warnings.
 
-    ``pipeline`` is a ``Cues3DPipeline`` (duck-typed, so this module imports no nerfstudio); ``mask_stats`` what
-    ``label_io.load_instance_maps`` counted while reading the training masks."""
+    The scale check runs only when the pipeline's thresholds are in metres.
+
+    Args:
+        pipeline: a ``Cues3DPipeline`` (duck-typed, so this module imports no nerfstudio).
+        mask_stats: what ``label_io.load_instance_maps`` counted while reading the training masks
+            (``labelled_pixels`` is used).
+
+    Returns:
+        The warnings, possibly none; errors are raised by the checks.
+    """
     dm = pipeline.datamanager
     outputs = dm.train_dataparser_outputs
     data = Path(dm.config.dataparser.data)
@@ -248,13 +274,20 @@ PHASE2_LOSS_KEYS = ("instances_dropped", "masks_without_points", "frames_without
 
 def phase2_losses(mask_maps: Sequence[np.ndarray], mask_frames: Sequence[int], corrected_stats: Dict[str, int],
                   read_stats: Dict[str, int]) -> Dict[str, int]:
-    """Count what phase 2 could not keep (pure; ``mask_frames`` is the frame of every mask that became 3D points).
+    """Count what phase 2 could not keep (pure).
 
     - ``instances_dropped``: instances beyond U − 1 after disambiguation (their pixels become unlabelled);
     - ``masks_without_points``: 2D masks with no valid pixel (opacity / depth tests), absent from M̃;
     - ``frames_without_points``: training frames with masks of which none has a valid pixel;
     - ``frames_capped`` / ``masks_dropped_at_read``: frames with more than U − 1 masks and the masks dropped
-      from them when the masks were read."""
+      from them when the masks were read.
+
+    Args:
+        mask_maps: per training frame, the (H, W) int mask label map (0 = no mask).
+        mask_frames: the frame of every mask that became 3D points.
+        corrected_stats: the stats of :func:`cues3d_ns.core.mask_extraction.corrected_maps` (``instances_dropped``).
+        read_stats: what reading the masks counted (``frames_truncated``, ``masks_dropped``).
+    """
     frames_with_points = set(int(f) for f in mask_frames)
     masks_in_maps = 0
     frames_without = 0

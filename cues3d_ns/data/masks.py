@@ -80,7 +80,17 @@ class MaskImportError(LabelDataError):
 def rle_counts_from_string(s: str | bytes) -> List[int]:
     """Decode COCO's compressed RLE string (pycocotools ``rleFrString``): 5 bits per character (offset 48), a
     continuation bit 0x20, sign extension from bit 0x10 of the last character, and counts[i] stored as a delta to
-    counts[i - 2] for i > 2."""
+    counts[i - 2] for i > 2.
+
+    Args:
+        s: the compressed ``counts`` string (ASCII ``str`` or ``bytes``).
+
+    Returns:
+        The run lengths.
+
+    Raises:
+        MaskImportError: the string ends inside a count.
+    """
     if isinstance(s, bytes):
         s = s.decode("ascii")
     counts: List[int] = []
@@ -124,7 +134,14 @@ def rle_decode(rle: Dict[str, Any]) -> np.ndarray:
     """A COCO RLE ``{"size": [h, w], "counts": str | bytes | list}`` → (h, w) bool mask.
 
     Run lengths alternate background/foreground starting with background, over the pixels in column-major
-    (Fortran) order — both for the compressed string and for the uncompressed list SAM writes."""
+    (Fortran) order — both for the compressed string and for the uncompressed list SAM writes.
+
+    Args:
+        rle: the RLE dict; ``counts`` is the compressed string or the list of run lengths.
+
+    Raises:
+        MaskImportError: a negative run length, or run lengths that do not sum to h × w.
+    """
     h, w = (int(v) for v in rle["size"])
     counts = rle["counts"]
     if isinstance(counts, (str, bytes)):
@@ -158,7 +175,17 @@ def paint_masks(masks: np.ndarray, scores: Optional[np.ndarray] = None,
                 min_area_frac: float = DEFAULT_MIN_AREA_FRAC) -> Tuple[np.ndarray, Dict[str, int]]:
     """Binary masks (N, H, W) → one uint16 id map (H, W) with IDs 1..T (see the module docstring for the rules).
 
-    Returns (map, stats with ``input``, ``dropped_small``, ``dropped_covered``, ``kept``)."""
+    Args:
+        masks: (N, H, W) bool (or 0/1) masks of one image.
+        scores: optional (N,) score per mask; None = order by area.
+        min_area_frac: masks whose own or still-visible area is below this fraction of the image are dropped.
+
+    Returns:
+        (map, stats with ``input``, ``dropped_small``, ``dropped_covered``, ``kept``).
+
+    Raises:
+        MaskImportError: ``masks`` is not 3D, ``scores`` has another length, or more than 65535 masks are kept.
+    """
     masks = np.asarray(masks)
     if masks.ndim != 3:
         raise MaskImportError(f"expected masks of shape (N, H, W), got {masks.shape}")
@@ -196,7 +223,19 @@ def paint_masks(masks: np.ndarray, scores: Optional[np.ndarray] = None,
 
 def compact_label_map(label: np.ndarray, min_area_frac: float = DEFAULT_MIN_AREA_FRAC) -> Tuple[np.ndarray, Dict[str, int]]:
     """An id map (any integer IDs, 0 = none) → uint16 IDs 1..T by descending area, dropping masks smaller than
-    ``min_area_frac`` of the image."""
+    ``min_area_frac`` of the image.
+
+    Args:
+        label: (H, W) int id map, 0 = no mask.
+        min_area_frac: masks below this fraction of the image's pixels are dropped.
+
+    Returns:
+        (map, stats with ``input``, ``dropped_small``, ``dropped_covered`` (always 0), ``kept``), as
+        :func:`paint_masks`.
+
+    Raises:
+        MaskImportError: more than 65535 masks are kept.
+    """
     ids, inverse, counts = np.unique(np.asarray(label).ravel(), return_inverse=True, return_counts=True)
     min_px = float(min_area_frac) * label.size
     is_mask = ids != 0
@@ -516,8 +555,27 @@ def _print(summary: Dict[str, Any], verbose: bool) -> None:
 def import_masks(fmt: str, src: Path, data: Path, min_area_frac: float = DEFAULT_MIN_AREA_FRAC,
                  score_key: str = "predicted_iou", overwrite: bool = False, allow_missing: bool = False,
                  verbose: bool = True) -> Dict[str, Any]:
-    """Turn saved segmenter outputs (``fmt`` = "cropformer", "sam" or "png") in ``src`` into
-    ``data/instances/<stem>.png`` and point ``data/transforms.json`` at them. Returns a summary dict."""
+    """Turn saved segmenter outputs in ``src`` into ``data/instances/<stem>.png`` and point ``data/transforms.json``
+    at them.
+
+    Args:
+        fmt: the source format, "cropformer", "sam" or "png" (see the module docstring).
+        src: the folder with the segmenter's outputs, one per image stem; not the output folder.
+        data: the scene folder or its ``transforms.json``.
+        min_area_frac: masks below this fraction of the image are dropped.
+        score_key: the SAM column used as the mask score (e.g. ``stability_score``).
+        overwrite: replace existing mask files in ``instances/``.
+        allow_missing: write empty masks for images without a source file instead of failing.
+        verbose: show a progress bar and print the summary.
+
+    Returns:
+        A summary dict (frames written / missing, masks in / dropped / kept, masks per frame, what changed in
+        transforms.json).
+
+    Raises:
+        MaskImportError: ``src`` is not a folder or is inside the output folder, unknown ``fmt``, mask files exist
+            without ``overwrite``, or images without masks without ``allow_missing``.
+    """
     src = Path(src)
     if not src.is_dir():
         raise MaskImportError(f"{src}: not a folder")
@@ -554,9 +612,24 @@ def generate_masks(data: Path, generate: Callable[[np.ndarray], List[Dict[str, A
                    verbose: bool = True) -> Dict[str, Any]:
     """Run an automatic mask generator on every image of ``data`` and write ``instances/`` (resumable).
 
-    ``generate(rgb)`` takes an (H, W, 3) uint8 RGB image and returns SAM-style annotations (``segmentation``: (H, W)
-    bool, ``predicted_iou``: the score). ``settings`` (JSON-serialisable) identify the run: a rerun with equal
-    settings resumes an unfinished one, keeping the frames it wrote."""
+    Args:
+        data: the scene folder or its ``transforms.json``.
+        generate: ``generate(rgb)`` takes an (H, W, 3) uint8 RGB image and returns SAM-style annotations
+            (``segmentation``: (H, W) bool, ``predicted_iou``: the score).
+        source: the generator's name, used in messages and the run record (e.g. ``sam-vit_b``).
+        settings: JSON-serialisable settings that identify the run: a rerun with equal settings resumes an
+            unfinished one, keeping the frames it wrote.
+        min_area_frac: masks below this fraction of the image are dropped.
+        overwrite: start again, replacing existing mask files (and an unfinished run of other settings).
+        verbose: show a progress bar and print the summary.
+
+    Returns:
+        The summary dict of :func:`import_masks`.
+
+    Raises:
+        MaskImportError: an unreadable image, mask files exist without ``overwrite``, or an unfinished run with
+            other settings.
+    """
     root, _, meta = _scene(data)
     by_stem = {Path(f["file_path"]).stem: root / f["file_path"] for f in meta["frames"]}
 
@@ -582,9 +655,29 @@ def run_sam(data: Path, checkpoint: Path, model_type: str = "vit_b", points_per_
     """Run segment-anything's automatic mask generator from a LOCAL checkpoint on every image of ``data`` and
     write ``instances/`` like :func:`import_masks` (score = predicted_iou). Nothing is downloaded.
 
-    ``model_type`` is a key of ``segment_anything.sam_model_registry`` (vit_b, vit_l, vit_h); the checkpoint is the
-    official ``.pth`` state dict (``sam_vit_b_01ec64.pth``, ...), loaded on the CPU first (``weights_only``) and then
-    moved to ``device`` (default: cuda when available). Resumable (:func:`generate_masks`)."""
+    Resumable (:func:`generate_masks`); the settings that change the masks (checkpoint, ``points_per_side`` and the
+    two thresholds) identify the run, the device and ``points_per_batch`` do not.
+
+    Args:
+        data: the scene folder or its ``transforms.json``.
+        checkpoint: the official ``.pth`` state dict (``sam_vit_b_01ec64.pth``, ...), loaded on the CPU first
+            (``weights_only``) and then moved to ``device``.
+        model_type: a key of ``segment_anything.sam_model_registry`` (vit_b, vit_l, vit_h).
+        points_per_side: SAM's prompt grid size per image side.
+        device: the torch device (default: cuda when available).
+        min_area_frac: masks below this fraction of the image are dropped.
+        pred_iou_thresh: SAM's predicted-IoU filter.
+        stability_score_thresh: SAM's stability-score filter.
+        points_per_batch: prompts per forward pass (speed and memory only).
+        overwrite: start again, replacing existing mask files.
+        verbose: show a progress bar and print the summary.
+
+    Returns:
+        The summary dict of :func:`import_masks`.
+
+    Raises:
+        MaskImportError: the checkpoint file is missing or ``model_type`` unknown (and as :func:`generate_masks`).
+    """
     import torch
 
     from cues3d_ns.core.extras import import_extra

@@ -190,8 +190,23 @@ def write_sens(path: Union[str, Path], header: SensHeader, poses: Sequence[np.nd
                colors: Sequence[Union[np.ndarray, bytes]], depths: Sequence[np.ndarray],
                timestamps: Optional[Sequence[Tuple[int, int]]] = None, jpeg_quality: int = 95,
                zlib_level: int = 6) -> Path:
-    """Write a ``.sens`` stream (JPEG colour, zlib uint16 depth, as ScanNet's). ``colors`` are BGR images, encoded
-    here, or already encoded JPEG bytes (written as they are); ``header.num_frames`` is set from ``poses``."""
+    """Write a ``.sens`` stream (JPEG colour, zlib uint16 depth, as ScanNet's), atomically.
+
+    Args:
+        path: the output file (its folder is created).
+        header: the stream header; must say jpeg colour and zlib_ushort depth; ``num_frames`` is taken from ``poses``.
+        poses: per frame, the 4x4 camera-to-world matrix (OpenCV axes, as ScanNet).
+        colors: per frame, a BGR uint8 image (encoded here) or already encoded JPEG bytes (written as they are).
+        depths: per frame, uint16 depth of shape ``header.depth_size[::-1]`` (metres = value / ``header.depth_shift``;
+            0 = invalid).
+        timestamps: per frame, (colour, depth) timestamps; default ``i * 33333`` for both.
+        jpeg_quality: JPEG quality of the images encoded here.
+        zlib_level: zlib compression level of the depth.
+
+    Raises:
+        ValueError: the per-frame sequences differ in length, the header names other compressions, an image does
+            not encode, or a depth image has the wrong dtype or shape.
+    """
     path = Path(path)
     n = len(poses)
     if not (len(colors) == len(depths) == n):

@@ -643,7 +643,14 @@ class Scene:
 
 def build_scene(layout: str = DEFAULT_LAYOUT) -> Scene:
     """The fixed room: 4 walls + floor + ceiling (stuff) and 18 furniture instances (things), plus, in the
-    ``tabletop`` layout (the default), 16 small things on the furniture (see :data:`LAYOUTS`)."""
+    ``tabletop`` layout (the default), 16 small things on the furniture (see :data:`LAYOUTS`).
+
+    Args:
+        layout: one of :data:`LAYOUTS`.
+
+    Raises:
+        ValueError: unknown ``layout``.
+    """
     L, W, H = ROOM_SIZE
     T = _WALL_T
     # The room slabs tile the outside of the room without overlapping: walls normal to x cover the corners so
@@ -749,7 +756,14 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
 def camera_poses(frames: int) -> List[np.ndarray]:
     """A smooth loop through the room: an ellipse 1 m from the walls at 1.33-1.57 m height with a vertical
     wobble, looking across the room at a target that sweeps around the opposite side and moves up and down, so
-    every object is seen from several distances and directions and the central chairs appear together."""
+    every object is seen from several distances and directions and the central chairs appear together.
+
+    Args:
+        frames: the number of poses, evenly spaced around the loop.
+
+    Returns:
+        One 4x4 camera-to-world matrix per frame (OpenGL convention, world z up, metres).
+    """
     L, W, _ = ROOM_SIZE
     cx, cy = L / 2.0, W / 2.0
     poses = []
@@ -783,10 +797,19 @@ _CEILING_LIGHT = (np.array([3.0, 2.5, 2.55]), 0.45)  # position, intensity: view
 def cast_rays(scene: Scene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 8192):
     """Nearest box hit per ray (slab test against all boxes at once).
 
-    Returns ``t`` (N,), ``box`` (N,) (-1 for no hit), ``axis`` (N,) and ``sign`` (N,) of the hit face normal.
     Cameras are always outside every box, so the entry distance of the slab test is the hit distance.  The
     all-boxes search runs in float32 one axis at a time (small temporaries, memory-bound otherwise); the
     winning box is then re-intersected in float64 so depths and hit points are exact.
+
+    Args:
+        scene: the room (:func:`build_scene`).
+        origins: (3,) or (N, 3) ray origins in metres, outside every box.
+        dirs: (N, 3) ray directions (need not be unit; ``t`` is in units of their length).
+        chunk: rays per float32 search batch (memory only).
+
+    Returns:
+        ``t`` (N,) (inf for no hit), ``box`` (N,) (-1 for no hit), ``axis`` (N,) and ``sign`` (N,) of the hit face
+        normal.
     """
     n = dirs.shape[0]
     origins = np.broadcast_to(np.asarray(origins, dtype=np.float64), dirs.shape)
@@ -849,8 +872,18 @@ def surface_colour(scene: Scene, p: np.ndarray, box: np.ndarray, axis: np.ndarra
 
 
 def render_frame(scene: Scene, c2w: np.ndarray, width: int, height: int, K: Optional[Dict[str, float]] = None):
-    """Render one view.  Returns (rgb uint8 HxWx3, GT instance id int32 HxW, GT class int32 HxW,
-    z-depth float64 HxW in metres)."""
+    """Render one view.
+
+    Args:
+        scene: the room (:func:`build_scene`).
+        c2w: 4x4 (or 3x4) camera-to-world matrix, OpenGL convention (looking along -z).
+        width: image width in pixels.
+        height: image height in pixels.
+        K: pinhole intrinsics as :func:`intrinsics` returns them; None = :func:`intrinsics` of the size.
+
+    Returns:
+        (rgb uint8 HxWx3, GT instance id int32 HxW, GT class int32 HxW, z-depth float64 HxW in metres).
+    """
     K = K or intrinsics(width, height)
     d = _pixel_dirs_cam(width, height, K) @ c2w[:3, :3].T
     o = c2w[:3, 3]
@@ -920,10 +953,16 @@ def simulate_segmenter(
 ) -> Tuple[np.ndarray, dict]:
     """Turn a GT instance map into what a zero-shot segmenter (CropFormer / SAM) would output for the frame.
 
-    ``instance_class`` maps GT instance id -> class id (to know things from stuff).  ``maps`` is an optional
-    precomputed boundary warp (shared with :func:`simulate_semantics`).  Returns the uint16 mask-ID map
-    (0 = no mask, IDs arbitrary in 1..65535 and unique within the frame) and a dict of the events applied,
-    expressed in GT instance ids.
+    Args:
+        gt_instance: (H, W) GT instance map of the frame (0 = none).
+        instance_class: maps GT instance id -> class id (to know things from stuff).
+        rng: the random generator; every random event of the frame draws from it.
+        noise: the failure model (default :class:`SegmenterNoise`).
+        maps: an optional precomputed boundary warp (shared with :func:`simulate_semantics`); None = draw one.
+
+    Returns:
+        The uint16 mask-ID map (0 = no mask, IDs arbitrary in 1..65535 and unique within the frame) and a dict of
+        the events applied, expressed in GT instance ids.
     """
     noise = noise or SegmenterNoise()
     h, w = gt_instance.shape
@@ -1037,7 +1076,19 @@ def simulate_semantics(
     Each visible object gets its GT class, or with probability ``semantic_confusion_prob`` (scaled down for
     stuff) a plausible wrong class, independently per frame, so multi-view voting can beat any single view.
     The map is warped with the same boundary field as the instance masks, and is 0 wherever the instance
-    segmenter reported no mask (the semantic labels classify the segmenter's regions)."""
+    segmenter reported no mask (the semantic labels classify the segmenter's regions).
+
+    Args:
+        gt_instance: (H, W) GT instance map of the frame (0 = none).
+        instance_class: maps GT instance id -> class id.
+        sim_instance: (H, W) the simulated segmenter's mask map of the frame (:func:`simulate_segmenter`).
+        rng: the random generator.
+        noise: the failure model (default :class:`SegmenterNoise`).
+        maps: the boundary warp used for ``sim_instance``; None = draw a new one.
+
+    Returns:
+        The semantic map and the confusions applied, as ``[GT instance id, GT class name, class name used]``.
+    """
     noise = noise or SegmenterNoise()
     cls_of = instance_class.astype(np.int64).copy()
     confusions = []
@@ -1072,8 +1123,17 @@ def sample_surface_points(scene: Scene, rng: np.random.Generator, density: float
 
     A face sample is kept only if the point 2 mm in front of it is free space inside the room: this drops
     the outside of the room slabs, faces resting on the floor / a table, the wall behind a picture, the leg
-    tops buried in a seat, etc.  Returns (xyz (N,3), rgb uint8 (N,3), instance (N,), class (N,)) and, with
-    ``with_face``, each point's box face (``box * 6 + axis * 2 + (normal sign > 0)``) for :func:`surface_triangles`.
+    tops buried in a seat, etc.
+
+    Args:
+        scene: the room (:func:`build_scene`).
+        rng: the random generator of the sample positions.
+        density: samples per square metre of face.
+        with_face: also return each point's box face.
+
+    Returns:
+        (xyz (N,3) float32, rgb uint8 (N,3), instance (N,), class (N,)) and, with ``with_face``, each point's box face
+        (``box * 6 + axis * 2 + (normal sign > 0)``) for :func:`surface_triangles`.
     """
     room_lo, room_hi = np.zeros(3), np.array(scene.room)
     pts, boxes, axes, signs = [], [], [], []
@@ -1119,7 +1179,16 @@ MESH_MAX_EDGE_M = 0.15  # surface_triangles drops longer triangle edges (they wo
 def surface_triangles(xyz: np.ndarray, face: np.ndarray, max_edge: float = MESH_MAX_EDGE_M) -> np.ndarray:
     """A triangle mesh over the sampled points themselves (vertex order kept, so superpoints computed on
     ``gt/mesh.ply`` label ``gt/points.ply``): a 2D Delaunay triangulation of each box face's samples, edges
-    longer than ``max_edge`` dropped, every triangle oriented along the face's outward normal."""
+    longer than ``max_edge`` dropped, every triangle oriented along the face's outward normal.
+
+    Args:
+        xyz: (N, 3) sampled points in metres.
+        face: (N,) box face of each point (:func:`sample_surface_points` with ``with_face``).
+        max_edge: triangles with a longer edge (metres) are dropped.
+
+    Returns:
+        (F, 3) int64 vertex indices into ``xyz``.
+    """
     from scipy.spatial import Delaunay
 
     xyz = np.asarray(xyz, dtype=np.float64)
@@ -1194,9 +1263,26 @@ def generate_scene(
     noise: Optional[SegmenterNoise] = None,
     layout: str = DEFAULT_LAYOUT,
 ) -> dict:
-    """Render the synthetic room into ``output`` (nerfstudio layout + GT, see the module docstring) and return a
-    summary dict (frames, objects, classes, mean masks per frame, noise event counts, ...).  ``layout`` is one
-    of :data:`LAYOUTS`; ``basic`` writes exactly the scene (and class list) of the time before the small things."""
+    """Render the synthetic room into ``output`` (nerfstudio layout + GT, see the module docstring).
+
+    Args:
+        output: the scene folder; a non-empty folder is only reused if it is a previous synth output.
+        frames: the number of views along :func:`camera_poses`.
+        width: image width in pixels.
+        height: image height in pixels.
+        seed: seed of all the randomness (segmenter and semantic noise, boundary warps, GT point samples).
+        progress: show a progress bar (when ``rich`` is installed).
+        noise: the segmenter failure model (default :class:`SegmenterNoise`).
+        layout: one of :data:`LAYOUTS`; ``basic`` writes exactly the scene (and class list) of the time before the
+            small things.
+
+    Returns:
+        A summary dict (frames, objects, classes, mean masks per frame, noise event counts, ...).
+
+    Raises:
+        FileExistsError: ``output`` is not empty and not a synth output.
+        ValueError: unknown ``layout``.
+    """
     t0 = time.time()
     output = Path(output)
     noise = noise or SegmenterNoise()

@@ -143,7 +143,14 @@ class LabelSet:
 
 def read_scannet_tsv(path: Path) -> List[Dict[str, str]]:
     """Rows of ``scannetv2-labels.combined.tsv`` as dicts keyed by the header (id, raw_category, category, count,
-    nyu40id, nyu40class, ...), columns found by name so their order does not matter."""
+    nyu40id, nyu40class, ...), columns found by name so their order does not matter.
+
+    Args:
+        path: the ``.tsv`` label map.
+
+    Raises:
+        DatasetError: the file is missing, or lacks the columns ``id`` and ``raw_category``.
+    """
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: label map (scannetv2-labels.combined.tsv) not found")
@@ -168,6 +175,13 @@ def read_class_list(path: Path) -> Tuple[List[int], List[str]]:
       is parsed, never executed);
     * a JSON list ``[{"id": 1, "name": "wall"}, ...]`` or ``{"ids": [...], "names": [...]}``;
     * a text file of ``<id> <name>`` (or tab/comma separated) lines.
+
+    Args:
+        path: the class list; the format is chosen by its suffix (``.py``, ``.json``, anything else = text).
+
+    Raises:
+        DatasetError: the file does not parse as its format, is empty, has unequal numbers of ids and names, or
+            uses id 0 (reserved for "unlabeled").
     """
     path = Path(path)
     text = path.read_text()
@@ -205,8 +219,17 @@ def read_class_list(path: Path) -> Tuple[List[int], List[str]]:
 
 
 def scannet_label_set(label_set: str, class_list: Optional[Path] = None) -> LabelSet:
-    """The ScanNet label set: "scannet20" (embedded) or "scannet200" (needs ``class_list``, e.g. the benchmark's
-    ``BenchmarkScripts/ScanNet200/scannet200_constants.py``; the 200-class table is not embedded here)."""
+    """The ScanNet label set: "scannet20" (embedded) or "scannet200".
+
+    Args:
+        label_set: "scannet20" or "scannet200".
+        class_list: a class list (:func:`read_class_list`), e.g. the benchmark's
+            ``BenchmarkScripts/ScanNet200/scannet200_constants.py``; needed for "scannet200" (the 200-class table is
+            not embedded here), optional for "scannet20" (replaces the embedded classes).
+
+    Raises:
+        DatasetError: unknown ``label_set``, or "scannet200" without ``class_list``.
+    """
     if label_set == "scannet20":
         if class_list is not None:
             ids, names = read_class_list(class_list)

@@ -100,6 +100,32 @@ def convert_replica(
     ``cx``/``cy`` (given or default) are in the renderers' pixel-index convention (pixel i's centre at i); the
     transforms.json gets ``cx + 0.5``, ``cy + 0.5`` (nerfstudio's convention, pixel i's centre at i + 0.5), so a
     centred camera has its principal point at exactly W / 2, H / 2.
+
+    Args:
+        src: the sequence folder (either layout).
+        dst: the output scene folder; a non-empty one is only reused if it is an earlier converter output (or with
+            ``overwrite``).
+        stride: keep one frame per window of ``stride`` frames.
+        size: (width, height) of the written images and label maps.
+        width: width of the rendering the intrinsics refer to (default: the layout's camera / the images' size);
+            must equal the images' width.
+        height: height of the rendering, likewise.
+        fx: focal length in pixels (default: the layout's, see above).
+        fy: focal length in pixels (default: the layout's).
+        cx: principal point in the renderers' convention (default: the layout's).
+        cy: principal point in the renderers' convention (default: the layout's).
+        hfov: horizontal field of view in degrees for the Semantic-NeRF layout.
+        semantic_info: Replica's ``info_semantic.json`` for the class names.
+        sharpest: take the sharpest valid frame of each window instead of the first.
+        overwrite: reuse a non-empty ``dst`` that is not a converter output.
+        jpeg_quality: quality of re-encoded JPEG images.
+        verbose: show progress bars and print the summary.
+
+    Returns:
+        The summary dict (frames written and dropped, image size, intrinsics, classes, warnings, ...).
+
+    Raises:
+        DatasetError: no images, images whose size differs from the intrinsics', or an unusable ``dst``.
     """
     src, dst = Path(src), Path(dst)
     size = (int(size[0]), int(size[1]))

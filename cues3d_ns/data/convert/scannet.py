@@ -126,15 +126,37 @@ def convert_scannet(
 ) -> Dict[str, Any]:
     """Convert one ScanNet scene (SensReader export + label zips + scan files) to the cues3d layout.
 
-    ``src`` holds ``color/<i>.jpg``, ``pose/<i>.txt`` (camera-to-world, OpenCV), ``intrinsic/intrinsic_color.txt``
-    (+ ``intrinsic_depth.txt``, ``depth/<i>.png``) and optionally ``label-filt/<i>.png`` / ``instance-filt/<i>.png``.
-    Without color/ and pose/ the scene's ``<scene>.sens`` is read directly (:mod:`cues3d_ns.data.sens`: colour JPEGs,
-    depth, poses and both cameras' intrinsics, frame ``i`` being what SensReader would export as ``<i>``), so the
-    SensReader export step is optional. The scan files (``<scene>_vh_clean_2.ply``,
-    ``<scene>.aggregation.json``, ``<scene>_vh_clean_2.0.010000.segs.json``) are looked up in ``scan_dir``
-    (default ``src``). ``label_map`` is ``scannetv2-labels.combined.tsv`` (default: looked up in ``src``, its
-    parent and grandparent, and ``scan_dir``); class GT needs it. Frames whose pose is missing or not finite
-    (ScanNet marks lost tracking with ``-inf``) are dropped and reported. Returns the summary dict.
+    Without color/ and pose/ in ``src`` the scene's ``<scene>.sens`` is read directly (:mod:`cues3d_ns.data.sens`:
+    colour JPEGs, depth, poses and both cameras' intrinsics, frame ``i`` being what SensReader would export as
+    ``<i>``), so the SensReader export step is optional. Frames whose pose is missing or not finite (ScanNet marks
+    lost tracking with ``-inf``) are dropped and reported.
+
+    Args:
+        src: the scene folder, holding ``color/<i>.jpg``, ``pose/<i>.txt`` (camera-to-world, OpenCV),
+            ``intrinsic/intrinsic_color.txt`` (+ ``intrinsic_depth.txt``, ``depth/<i>.png``) and optionally
+            ``label-filt/<i>.png`` / ``instance-filt/<i>.png``; or, instead of that export, the scene's ``.sens``.
+        dst: the output scene folder; a non-empty one is only reused if it is an earlier converter output (or with
+            ``overwrite``).
+        stride: keep one frame per window of ``stride`` frames.
+        size: (width, height) of the written images and label maps.
+        label_set: "scannet20" or "scannet200" (:func:`cues3d_ns.data.convert.common.scannet_label_set`).
+        label_map: ``scannetv2-labels.combined.tsv`` (default: looked up in ``src``, its parent and grandparent, and
+            ``scan_dir``); class GT needs it.
+        class_list: the label set's class list (needed for scannet200).
+        scan_dir: where the scan files (``<scene>_vh_clean_2.ply``, ``<scene>.aggregation.json``,
+            ``<scene>_vh_clean_2.0.010000.segs.json``) are looked up (default ``src``).
+        gt: write the 2D and 3D ground truth (False: images and poses only).
+        sharpest: take the sharpest valid frame of each window instead of the first.
+        overwrite: reuse a non-empty ``dst`` that is not a converter output.
+        jpeg_quality: quality of re-encoded JPEG images.
+        verbose: show progress bars and print the summary.
+
+    Returns:
+        The summary dict (frames written and dropped, image size, intrinsics, label set, GT counts, warnings, ...).
+
+    Raises:
+        DatasetError: missing inputs (images, poses, intrinsics, the label map with ``gt``), inconsistent scan files,
+            or an unusable ``dst``.
     """
     src, dst = Path(src), Path(dst)
     scan_dir = Path(scan_dir) if scan_dir is not None else src

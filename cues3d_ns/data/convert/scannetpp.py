@@ -67,16 +67,39 @@ def convert_scannetpp(
 
     Poses are kept as given (nerfstudio/OpenGL convention, in the coordinates of the aligned scan, so the GT mesh
     lines up); ``applied_transform`` / ``applied_scale`` are *not* copied (they would re-map the frame away from
-    the mesh's; kept under ``cues3d_convert`` for reference). Frames flagged ``is_bad`` are dropped and reported;
-    ``test_frames`` are included with ``include_test_frames`` (the NVS hold-out images that exist on disk).
-    OPENCV_FISHEYE (DSLR) images are undistorted to a pinhole camera with OpenCV's fisheye model and
-    ``balance=0`` — the official ``dslr/undistort.py`` rule — unless ``undistort=False``, which keeps the fisheye
-    model and its k1..k4 (nerfstudio supports it). OPENCV (iPhone) distortion parameters are kept.
+    the mesh's; kept under ``cues3d_convert`` for reference). Frames flagged ``is_bad`` are dropped and reported.
+    OPENCV (iPhone) distortion parameters are kept.
 
     GT: ``scans/mesh_aligned_0.05.ply`` vertices with ``scans/segments.json`` + ``scans/segments_anno.json``
-    (segGroups as in ScanNet). ``classes`` is a class list (one name per line, e.g. the benchmark's
-    ``metadata/semantic_benchmark/top100_instance.txt``); objects whose raw label is not in it (case-insensitive
-    exact match) are unannotated. Without it the classes are the scene's own raw labels, sorted.
+    (segGroups as in ScanNet); without them no 3D GT is written (a warning says so).
+
+    Args:
+        src: the scene folder, or its ``dslr/`` or ``iphone/`` folder.
+        dst: the output scene folder; a non-empty one is only reused if it is an earlier converter output (or with
+            ``overwrite``).
+        device: "dslr" or "iphone", the capture to convert when ``src`` is the scene folder.
+        transforms: the ``transforms.json`` to use (default ``<device>/nerfstudio/transforms.json``; a relative path
+            that does not exist is taken relative to the device folder).
+        stride: keep one frame per window of ``stride`` frames.
+        size: (width, height) of the written images.
+        undistort: OPENCV_FISHEYE (DSLR) images are undistorted to a pinhole camera with OpenCV's fisheye model and
+            ``balance=0`` — the official ``dslr/undistort.py`` rule; False keeps the fisheye model and its k1..k4
+            (nerfstudio supports it).
+        include_test_frames: also convert ``test_frames`` (the NVS hold-out images that exist on disk).
+        classes: a class list (one name per line, e.g. the benchmark's
+            ``metadata/semantic_benchmark/top100_instance.txt``); objects whose raw label is not in it
+            (case-insensitive exact match) are unannotated. None: the classes are the scene's own raw labels, sorted.
+        gt: write the 3D ground truth.
+        overwrite: reuse a non-empty ``dst`` that is not a converter output.
+        jpeg_quality: quality of re-encoded JPEG images.
+        verbose: show progress bars and print the summary.
+
+    Returns:
+        The summary dict (frames written and dropped, image size, undistortion, classes, GT counts, warnings, ...).
+
+    Raises:
+        DatasetError: ``src`` is not a ScanNet++ scene, ``transforms`` is missing, images disagree with it, the GT
+            files are inconsistent, or ``dst`` is unusable.
     """
     src, dst = Path(src), Path(dst)
     size = (int(size[0]), int(size[1]))
