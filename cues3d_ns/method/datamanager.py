@@ -40,10 +40,14 @@ def sample_labelled_pixels(label_map: torch.Tensor, num: int, generator: torch.G
                            mode: Literal["pixels", "masks", "mixed"] = "pixels") -> Optional[torch.Tensor]:
     """(num, 2) (y, x) pixels with a label != 0 from one (H, W) map, or None if it has none.
 
-    ``pixels``: uniform over labelled pixels, with replacement (the authors' sampler), so masks get rays in
-    proportion to their area. ``masks``: first a mask uniformly, then a pixel inside it, so a 30-pixel mask gets as
-    many rays as the wall (the Hungarian cost is per mask, not per pixel). ``mixed``: half the rays each way, so
-    small masks are seen every step and large ones keep rays in proportion to their area.
+    Args:
+        label_map: (H, W) int label map of one image, 0 = no mask.
+        num: the number of pixels to draw (with replacement).
+        generator: the torch random generator the draws use.
+        mode: ``pixels``: uniform over labelled pixels (the authors' sampler), so masks get rays in proportion to
+            their area. ``masks``: first a mask uniformly, then a pixel inside it, so a 30-pixel mask gets as many
+            rays as the wall (the Hungarian cost is per mask, not per pixel). ``mixed``: half the rays each way, so
+            small masks are seen every step and large ones keep rays in proportion to their area.
     """
     if mode == "mixed":
         half = num // 2

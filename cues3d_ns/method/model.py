@@ -185,6 +185,13 @@ class Cues3DModel(NerfactoModel):
 
         Needs ``clip_checkpoint`` in the model config and instance features stored by ``cues3d query``; the CLIP
         model is loaded on the first query and kept on this model.
+
+        Args:
+            text: the query, e.g. ``"chair"``.
+            top_k: the most instances returned (only those with a feature).
+
+        Raises:
+            RuntimeError: no CLIP checkpoint is configured, or no instance features are stored yet.
         """
         from cues3d_ns.core.clip_features import load_clip, rank_with_embeddings
 
@@ -294,7 +301,12 @@ class Cues3DModel(NerfactoModel):
         """Instance logits of the phase-1 per-image batch: (num_rays, U), gradients to the instance field only.
 
         The density/proposal part runs under ``no_grad``: the instance loss uses detached weights anyway, so this
-        costs a forward pass of the density networks (no colour MLP, no backward).
+        costs a forward pass of the density networks (no colour MLP, no backward). The proposal sampler's step counter
+        is left as it was.
+
+        Args:
+            ray_bundle: the per-image batch's rays (the collider and, in training, the camera optimizer are applied
+                here).
         """
         sampler = self.proposal_sampler
         # The proposal sampler keeps a step counter that decides when its networks get gradients; an extra pass
@@ -313,10 +325,18 @@ class Cues3DModel(NerfactoModel):
 
     @torch.no_grad()
     def render_depth_and_instances(self, camera: Cameras, num_rays_per_chunk: Optional[int] = None) -> Dict[str, Tensor]:
-        """Depth (median and expected), accumulation, colour, argmax instance ID with its probability, and the 3D surface point of every pixel of one camera (for phase 2).
+        """Depth (median and expected), accumulation, colour, argmax instance ID with its probability, and the 3D
+        surface point of every pixel of one camera (for phase 2).
 
         Chunked so that the U-channel logits never exist for a whole image; results are returned on the CPU.
-        The camera should carry the refined pose (see :meth:`refined_train_camera`).
+
+        Args:
+            camera: one camera; it should carry the refined pose (see :meth:`refined_train_camera`).
+            num_rays_per_chunk: rays per forward pass (default: the config's ``eval_num_rays_per_chunk``).
+
+        Returns:
+            (H, W) maps ``depth`` (distance along the unit ray), ``expected_depth``, ``accumulation``,
+            ``instance_confidence``, ``instance_id`` (int32), and (H, W, 3) ``rgb`` and ``points`` (model frame).
         """
         ray_bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
         height, width = ray_bundle.origins.shape[:2]

@@ -148,7 +148,14 @@ class Cues3DPipeline(VanillaPipeline):
 
     def get_train_loss_dict(self, step: int):
         """VanillaPipeline's step, plus the phase-1 instance batch: the all-image rays train the radiance field (and,
-        in phase 3, the instance cross-entropy); the per-image rays only the Hungarian instance loss."""
+        in phase 3, the instance cross-entropy); the per-image rays only the Hungarian instance loss.
+
+        Args:
+            step: the training step, passed to the datamanager.
+
+        Returns:
+            (model_outputs, loss_dict, metrics_dict), as nerfstudio's pipeline.
+        """
         ray_bundle, batch = self.datamanager.next_train(step)
         self.model.instance_head_on_train_batch = self.phase != PHASE_HUNGARIAN
         model_outputs = self._model(ray_bundle)
@@ -190,8 +197,12 @@ class Cues3DPipeline(VanillaPipeline):
     def extract_masks(self, mask_maps: List[np.ndarray]) -> Tuple[MaskSet, Dict[int, Dict[str, np.ndarray]]]:
         """Render depth + instance IDs of every training view and back-project every 2D mask (paper Sec. 3.3.1).
 
-        Also returns, for a few evenly spaced views, the rendered RGB and M̂ (each mask filled with its majority
-        rendered ID) for the phase-2 preview images.
+        Args:
+            mask_maps: per training view, the (H, W) 2D mask label map M_n (0 = no mask).
+
+        Returns:
+            The masks as 3D point sets, and, for a few evenly spaced views (by view index), the rendered RGB and M̂
+            (each mask filled with its majority rendered ID) for the phase-2 preview images.
         """
         cameras = self.datamanager.train_dataset.cameras
         preview = set(np.linspace(0, len(cameras) - 1, min(self.PREVIEW_VIEWS, len(cameras))).round().astype(int).tolist())
@@ -263,7 +274,15 @@ class Cues3DPipeline(VanillaPipeline):
                    mask_maps: Optional[List[np.ndarray]] = None) -> Dict[str, float]:
         """Phase 2: 3D mask extraction + disambiguation + ID correction; switches to phase 3 when ``apply``.
 
-        ``mask_maps`` are the per-image 2D masks M_n (default: the store's maps, which are M_n during phase 1).
+        Args:
+            step: the training step, for the logs and the preview images.
+            output_dir: where the phase-2 summary, the mask table and (if configured) the corrected maps are written
+                (default: the run folder; nothing is written without one).
+            apply: switch the label store to the corrected maps and phase 3.
+            mask_maps: the per-image 2D masks M_n (default: the store's maps, which are M_n during phase 1).
+
+        Returns:
+            The phase-2 stats (masks, groups, instances, timings, losses, grouping scores when GT exists).
         """
         CONSOLE.rule(f"Cues3D phase 2 at step {step}")
         old_maps = mask_maps if mask_maps is not None else self.labels.all_maps()

@@ -47,7 +47,14 @@ PHASE_CROSS_ENTROPY = 3
 
 def resize_buffers_for_load(module: nn.Module, state_dict, prefix: str, names: Sequence[str]) -> None:
     """Give data-sized buffers the checkpoint's shapes before loading, instead of failing with a size mismatch
-    (a module built without the data, e.g. for ns-viewer, starts with empty buffers)."""
+    (a module built without the data, e.g. for ns-viewer, starts with empty buffers).
+
+    Args:
+        module: the module whose buffers are replaced (by empty tensors of the checkpoint's shape, on their device).
+        state_dict: the state dict being loaded.
+        prefix: the module's key prefix in ``state_dict``.
+        names: the buffer attribute names to resize.
+    """
     for name in names:
         key = prefix + name
         if key in state_dict and state_dict[key].shape != getattr(module, name).shape:
@@ -125,7 +132,15 @@ class LabelStore(nn.Module):
 
         A resume replaces the maps read from the data by the checkpoint's; with another scene, another split or
         resized images, ray lookups would index the wrong pixels (or out of range) for the rest of training. An
-        empty store (ns-viewer, built without reading masks) accepts any checkpoint."""
+        empty store (ns-viewer, built without reading masks) accepts any checkpoint.
+
+        Args:
+            state_dict: the state dict being loaded.
+            prefix: the store's key prefix in ``state_dict``.
+
+        Raises:
+            LabelDataError: the checkpoint has another number of frames or another map size for some frame.
+        """
         from cues3d_ns.io.label_io import LabelDataError
 
         keys = (prefix + "heights", prefix + "widths")

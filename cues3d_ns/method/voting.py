@@ -16,10 +16,25 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
                    stuff_names: Optional[Sequence[str]] = None, rule: Optional[str] = None) -> Optional[Dict]:
     """Multi-view semantic voting (paper Sec. 3.5) over the training views; stores the result on the model.
 
-    Uses the corrected maps M̃ of phase 3 and the user's 2D semantic maps (any open-vocabulary segmenter; per
-    frame ``semantic_file_path`` or ``semantics/<stem>.png``) with ``classes.txt``. ``rule``: the per-view vote
-    (``overlap`` / ``iou``; default: the run's ``--pipeline.vote-rule``, older runs: the paper's overlap). Returns
-    None when the scene has no semantic maps (nothing to vote with).
+    Uses the corrected maps M̃ of phase 3 and the user's 2D semantic maps (any open-vocabulary segmenter) with
+    ``classes.txt``.
+
+    Args:
+        pipeline: a trained ``Cues3DPipeline`` in phase 3.
+        semantics_dir: folder of ``<stem>.png`` semantic maps (default: per frame ``semantic_file_path`` or
+            ``semantics/<stem>.png``).
+        classes_file: the class list (default: the scene's ``classes.txt``).
+        stuff_names: the stuff class names (default: wall, floor, ceiling).
+        rule: the per-view vote (``overlap`` / ``iou``; default: the run's ``--pipeline.vote-rule``, older runs: the
+            paper's overlap).
+
+    Returns:
+        None when the scene has no semantic maps or no class list (nothing to vote with), else ``votes``,
+        ``instance_class``, ``instance_score``, ``class_names``, ``stuff_ids`` and ``rule``.
+
+    Raises:
+        RuntimeError: the pipeline is not in phase 3.
+        LabelDataError: a semantic map has a class index beyond the class list (or is unreadable / misaligned).
     """
     dm = pipeline.datamanager
     data = Path(dm.config.dataparser.data)
