@@ -61,6 +61,16 @@ def ap_matches(gt_labels, pred_masks, pred_scores, valid_class_ids: Sequence[int
     The benchmark's ``assign_instances_for_scan`` result reduced to numbers: per label, the evaluated GT instances
     ``[instance_id, vert_count]`` (ascending id) and the predictions in file order
     ``[pred_id, vert_count, confidence, void_intersection, [[gt_index, intersection], ...]]``. A few kB per scene.
+
+    Args:
+        gt_labels: (P,) GT per point, ``class_id * 1000 + instance``; 0 = unannotated.
+        pred_masks: K masks over the same P points ((K, P) array or list of (P,) arrays, non-zero = inside), in
+            file order.
+        pred_scores: (K,) confidences.
+        valid_class_ids: the evaluated classes (0 is dropped).
+        pred_classes: (K,) class ids, needed only for ``class_agnostic=False``.
+        class_agnostic: all GT instances and predictions get one label.
+        min_region_size: predictions and GT with fewer points are skipped (benchmark: 100).
     """
     gt2pred, pred2gt = metrics._assign_instances_for_scan(
         gt_labels, pred_masks, pred_scores, pred_classes,

@@ -73,7 +73,15 @@ TRAIN_SPLIT_FRACTION = 0.8
 
 def held_out_stems(stems: Sequence[str], train_fraction: float = TRAIN_SPLIT_FRACTION) -> List[str]:
     """The frames nerfstudio's ``eval_mode="fraction"`` split holds out: names sorted, ``ceil(n * fraction)``
-    training frames at equal intervals (``linspace(0, n - 1, ..., dtype=int)``), the rest for evaluation."""
+    training frames at equal intervals (``linspace(0, n - 1, ..., dtype=int)``), the rest for evaluation.
+
+    Args:
+        stems: the image stems of all frames (any order).
+        train_fraction: nerfstudio's ``train_split_fraction``.
+
+    Returns:
+        The held-out stems, sorted.
+    """
     stems = sorted(stems)
     n = len(stems)
     train = np.linspace(0, n - 1, math.ceil(n * train_fraction), dtype=int)
@@ -172,6 +180,13 @@ def backproject_labels(frame: SensorFrame) -> Tuple[np.ndarray, np.ndarray, np.n
 
     Each depth pixel centre is lifted with the depth intrinsics, then projected with the colour intrinsics into
     the label map (the two cameras share the pose, as in ScanNet); points outside the label map are dropped.
+
+    Args:
+        frame: one held-out frame (predicted instance map, sensor depth, pose and both intrinsics).
+
+    Returns:
+        (points (N, 3) in the frame's world units, labels (N,) int64, confidences (N,); 1 where the frame carries no
+        confidence).
     """
     d = frame.depth
     rows, cols = np.nonzero(d > 0)
@@ -195,7 +210,17 @@ def backproject_labels(frame: SensorFrame) -> Tuple[np.ndarray, np.ndarray, np.n
 
 def fill_unlabelled(points: np.ndarray, labels: np.ndarray, radius: float, tree=None) -> Tuple[np.ndarray, int]:
     """Label-0 points take the majority label of the points within ``radius`` (0 and themselves included; ties:
-    the smaller label), repeated until the number of label-0 points stops changing. Returns (labels, rounds)."""
+    the smaller label), repeated until the number of label-0 points stops changing.
+
+    Args:
+        points: (N, 3) point positions.
+        labels: (N,) int labels, 0 = unlabelled; not modified.
+        radius: neighbourhood radius, in the units of ``points``.
+        tree: a ``scipy.spatial.cKDTree`` of ``points`` to reuse (None: built here).
+
+    Returns:
+        (labels, rounds): the filled labels and the number of rounds run.
+    """
     from scipy.spatial import cKDTree
 
     labels = np.asarray(labels, dtype=np.int64).copy()
@@ -236,10 +261,17 @@ def sensor_depth_labels(points: np.ndarray, frames: Iterable[SensorFrame], match
                         fill_radius: float = 0.1, fill: bool = True) -> Dict[str, np.ndarray]:
     """The authors' 2D->3D protocol: vertex labels from the held-out frames' label maps and sensor depth.
 
-    ``points`` and the radii are in the same units as the frames' poses and depth (metres for ScanNet). Returns
-    per vertex ``instance`` (after the fill), ``projected`` (bool: labelled by the votes themselves),
-    ``confidence`` (mean confidence of the winning votes; vote share when frames carry no confidence; 0 where
-    filled), ``votes`` (how many pixels voted for the vertex) and ``fill_rounds``.
+    Args:
+        points: (N, 3) GT point cloud, in the same units as the frames' poses and depth (metres for ScanNet).
+        frames: the held-out frames (:class:`SensorFrame`).
+        match_radius: a back-projected pixel votes for its nearest vertex only within this distance.
+        fill_radius: neighbourhood radius of :func:`fill_unlabelled`.
+        fill: fill the vertices no pixel voted for.
+
+    Returns:
+        Per vertex ``instance`` (after the fill), ``projected`` (bool: labelled by the votes themselves),
+        ``confidence`` (mean confidence of the winning votes; vote share when frames carry no confidence; 0 where
+        filled), ``votes`` (how many pixels voted for the vertex) and ``fill_rounds``.
     """
     from scipy.spatial import cKDTree
 
@@ -315,9 +347,18 @@ def score_3d(gt_labels: np.ndarray, instance: np.ndarray, ids: np.ndarray, score
              subset: Optional[np.ndarray] = None) -> Dict:
     """One flat 3D row: class-agnostic AP/AP50/AP25 (+ 3D mIoU/mAcc and per-class AP when classes are known).
 
-    ``instance`` is the per-point predicted id, ``ids``/``scores`` the instances and their confidences (ids absent
-    from ``instance`` are dropped). ``instance_class`` maps instance id -> class id. With ``subset`` (bool per
-    point) the AP is also computed on those points only (``ap_subset`` ...), e.g. the points the projection labels.
+    Args:
+        gt_labels: (P,) GT per point, ``class_id * 1000 + instance`` (0 = unannotated).
+        instance: (P,) predicted instance id per point, 0 = none.
+        ids: the predicted instances (ids absent from ``instance`` are dropped).
+        scores: the confidence of each of ``ids``.
+        thing_ids: the evaluated (thing) classes.
+        num_classes: the number of classes including class 0, for the 3D confusion matrix.
+        names: class id -> name, for the per-class keys.
+        instance_class: instance id -> class id; None = no semantic scores.
+        per_class: also compute per-class AP (needs ``instance_class``).
+        subset: (P,) bool; the AP is also computed on those points only (``ap_subset`` ...), e.g. the points the
+            projection labels.
     """
     gt_labels = np.asarray(gt_labels, dtype=np.int64)
     instance = np.asarray(instance, dtype=np.int64)
@@ -352,8 +393,14 @@ def score_2d(pred_sem: List[np.ndarray], pred_inst: List[np.ndarray], gt_sem: Li
              gt_inst: List[np.ndarray], classes: List[Dict], pred_void_is_class: bool = True) -> Dict:
     """PQ^scene (Panoptic Lifting), mIoU, mAcc over the pooled held-out frames.
 
-    ``pred_void_is_class`` (default, as Panoptic Lifting's scorer): predicted class 0 is a stuff class of its own,
-    so pixels a method leaves unlabelled count against it; False treats them as "no prediction" (void).
+    Args:
+        pred_sem: per frame, the predicted class map.
+        pred_inst: per frame, the predicted (panoptic) instance map, ids consistent across frames.
+        gt_sem: per frame, the GT class map.
+        gt_inst: per frame, the GT instance map.
+        classes: the GT class list (``id``, ``name``, ``stuff``).
+        pred_void_is_class: (default, as Panoptic Lifting's scorer) predicted class 0 is a stuff class of its own,
+            so pixels a method leaves unlabelled count against it; False treats them as "no prediction" (void).
     """
     num_classes = max(int(c["id"]) for c in classes) + 1
     thing_ids = {int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")}
@@ -367,9 +414,17 @@ def score_2d(pred_sem: List[np.ndarray], pred_inst: List[np.ndarray], gt_sem: Li
 
 def score_2d_per_class(pred_sem: List[np.ndarray], gt_sem: List[np.ndarray], classes: List[Dict],
                        input_sem: Optional[List[np.ndarray]] = None) -> Dict:
-    """Per GT class: IoU of the predicted semantic maps and (with ``input_sem``, the 2D semantic maps the run was
-    trained with, same frames) of the input maps, and the class's GT pixel count (:func:`metrics.per_class_iou_table`).
-    ``miou`` is the ``2d`` row's mIoU, ``miou_input`` the ``2d_input_semantics`` one."""
+    """Per GT class: IoU of the predicted semantic maps and (with ``input_sem``) of the input maps, and the class's GT
+    pixel count (:func:`metrics.per_class_iou_table`).
+
+    ``miou`` is the ``2d`` row's mIoU, ``miou_input`` the ``2d_input_semantics`` one.
+
+    Args:
+        pred_sem: per frame, the predicted class map.
+        gt_sem: per frame, the GT class map.
+        classes: the GT class list (``id``, ``name``, ``stuff``).
+        input_sem: per frame, the 2D semantic maps the run was trained with (same frames); None = predicted only.
+    """
     num_classes = max(int(c["id"]) for c in classes) + 1
     conf = sum(metrics.confusion_matrix(p.ravel(), g.ravel(), num_classes) for p, g in zip(pred_sem, gt_sem))
     conf_in = None
@@ -388,7 +443,17 @@ def score_instance_recall(pred_inst: List[np.ndarray], gt_inst: List[np.ndarray]
                           edges: Sequence[float] = metrics.RECALL_SIZE_EDGES, split: float = 500) -> Dict:
     """Instance recall by size (:func:`metrics.instance_recall_by_size`) as one flat row: ``recall``, then
     ``things_<bucket>`` / ``recall_<bucket>`` per size bucket (``lt100``, ``100_500``, ``500_2000``, ``ge2000``,
-    ``lt500``, ``ge500``), and ``instances``: per GT thing its mean area, best IoU and whether it is matched."""
+    ``lt500``, ``ge500``), and ``instances``: per GT thing its mean area, best IoU and whether it is matched.
+
+    Args:
+        pred_inst: per frame, the predicted instance map.
+        gt_inst: per frame, the GT instance map (ids consistent across frames).
+        gt_sem: per frame, the GT class map.
+        classes: the GT class list (``id``, ``name``, ``stuff``); stuff instances are not counted.
+        instance_names: GT instance id -> name for the ``instances`` list (default: the id).
+        edges: size bucket edges in pixels.
+        split: pixel size of the extra ``< split`` / ``>= split`` pair of buckets.
+    """
     thing_ids = {int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")}
     names = class_names(classes)
     r = metrics.instance_recall_by_size(pred_inst, gt_inst, gt_sem, thing_ids, edges=edges, split=split)
@@ -435,7 +500,23 @@ def protocol_rows(gt_labels: np.ndarray, protocol: str, instance: np.ndarray, co
                   constant_confidence: bool = False) -> Dict[str, Dict]:
     """The JSON rows of one protocol: without and (when superpoints are given) with superpoint pooling.
 
-    ``arrays``, when given, receives per row what pooling AP over scenes needs (:func:`save_prediction_arrays`).
+    Args:
+        gt_labels: (P,) GT per point, ``class_id * 1000 + instance``.
+        protocol: the 2D->3D protocol's name (``rendered`` or ``sensor-depth``), for the row keys.
+        instance: (P,) predicted instance id per point, 0 = none.
+        confidence: (P,) confidence per point; an instance's score is its mean over the ``scored`` points.
+        scored: (P,) bool, the points that score their instance (None: all).
+        classes: the GT class list (``id``, ``name``, ``stuff``).
+        instance_class: instance id -> class id; None = no semantic scores.
+        superpoints: (P,) superpoint id per point; None = no pooled row.
+        per_class: also compute per-class AP.
+        extra: entries copied into every row.
+        subset: (P,) bool, points for the extra ``*_subset`` AP (see :func:`score_3d`).
+        arrays: when given, receives per row what pooling AP over scenes needs (:func:`save_prediction_arrays`).
+        constant_confidence: score every instance 1 (the authors' ``eval/eval.py``).
+
+    Returns:
+        Row key (:func:`section_name`) -> row.
     """
     from cues3d_ns.core.superpoints import pool_labels
 
@@ -469,7 +550,15 @@ PREDICTIONS_DIR = layout.EVAL_PREDICTIONS_DIR
 def save_prediction_arrays(folder: Path, arrays: Dict[str, Dict]) -> Dict[str, str]:
     """Per 3D row an NPZ with the per-vertex predicted ``instance``, ``instance_ids`` / ``_scores`` / ``_classes``,
     the ``gt_labels`` and ``valid_class_ids`` -- what :func:`cues3d_ns.core.metrics.scannet_instance_ap_scenes` needs to
-    pool AP over scenes the way the ScanNet benchmark does (not a mean of per-scene APs). Returns section -> path."""
+    pool AP over scenes the way the ScanNet benchmark does (not a mean of per-scene APs).
+
+    Args:
+        folder: the evaluation folder; the files go into its predictions subfolder as ``<section>.npz``.
+        arrays: section -> arrays, as :func:`protocol_rows` fills them.
+
+    Returns:
+        Section -> path written.
+    """
     out = {}
     for section, arr in arrays.items():
         path = Path(folder) / PREDICTIONS_DIR / f"{section}.npz"
@@ -482,7 +571,13 @@ def save_prediction_arrays(folder: Path, arrays: Dict[str, Dict]) -> Dict[str, s
 # ---------------------------------------------------------------------------------------------------- figure
 def frame_figure(rows: Sequence[Tuple[np.ndarray, ...]], tile_width: int = 240) -> np.ndarray:
     """One RGB image, a row per frame: GT instances | rgb | predicted instances | panoptic (class colour, instance
-    borders dark). Each input row is (gt_instance, rgb uint8, pred_instance, pred_semantic or None)."""
+    borders dark).
+
+    Args:
+        rows: per frame, (gt_instance, rgb uint8, pred_instance, pred_semantic or None); a missing semantic map
+            gives a black tile.
+        tile_width: width of each tile in pixels (height from the prediction's aspect ratio).
+    """
     from cues3d_ns.core.palette import colorize_ids
     from cues3d_ns.core.semantics import semantic_palette
 

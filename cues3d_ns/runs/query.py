@@ -32,6 +32,14 @@ def compute_instance_embeddings(pipeline, clip, min_area: int = 100) -> np.ndarr
 
 def store_embeddings_in_checkpoint(session: RunSession, embeddings: np.ndarray) -> Path:
     """The instance features into the session's checkpoint, atomically (:meth:`RunSession.update_checkpoint`), so
-    the viewer's text box finds them without recomputing."""
+    the viewer's text box finds them without recomputing.
+
+    Args:
+        session: the loaded run.
+        embeddings: (K+1, D) per-instance features (stored as float32).
+
+    Returns:
+        The checkpoint's path.
+    """
     return session.update_checkpoint({
         "_model.semantics.instance_embeddings": torch.from_numpy(np.asarray(embeddings, np.float32))})

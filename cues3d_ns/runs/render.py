@@ -96,7 +96,14 @@ def fused_surface_points(pipeline, voxel_size_m: float = 0.02, min_accumulation:
                          cache: Optional[Dict] = None) -> Dict[str, np.ndarray]:
     """The scene's own surface points from rendered depth of the training views, fused and voxel-downsampled.
 
-    Returns model-frame ``points``, ``rgb`` (0..1), ``instance`` (majority per voxel), ``confidence``.
+    Args:
+        pipeline: the trained pipeline.
+        voxel_size_m: voxel edge in metres (converted to model units with the scene scale).
+        min_accumulation: pixels with less rendered opacity give no point.
+        cache: a session's render cache (see :func:`render_frames`).
+
+    Returns:
+        Model-frame ``points``, ``rgb`` (0..1), ``instance`` (majority per voxel), ``confidence``.
     """
     voxel = voxel_size_m * pipeline.scene_scale()
     chunks: List[Tuple[np.ndarray, ...]] = []
@@ -122,7 +129,21 @@ def project_labels(pipeline, points_model: np.ndarray, depth_tolerance_m: float 
     Each training view votes for the label it renders at a point's pixel when the point is *visible* there: in
     front of the camera, inside the image, and within ``depth_tolerance_m`` of the rendered depth (an occluded
     point is farther than the rendered surface and takes no vote). A point gets its majority label; points no view
-    sees get 0. Also returns per point the mean rendered confidence of its winning label.
+    sees get 0.
+
+    Args:
+        pipeline: the trained pipeline.
+        points_model: (N, 3) points in the model frame.
+        depth_tolerance_m: visibility tolerance in metres (converted to model units with the scene scale).
+        min_accumulation: pixels with less rendered opacity render instance 0, which casts no vote.
+        cache: a session's render cache (see :func:`render_frames`).
+
+    Returns:
+        Per point ``instance`` (majority label), ``confidence`` (mean rendered confidence of its winning label) and
+        ``views`` (how many views voted for it).
+
+    Raises:
+        MemoryError: points × instance slots exceed the vote table's limit (downsample the points first).
     """
     tol = depth_tolerance_m * pipeline.scene_scale()
     num = len(points_model)

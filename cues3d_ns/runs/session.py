@@ -26,7 +26,12 @@ def load_pipeline(config_path: Path, test_mode: TestMode = "inference"):
     The checkpoint is the one next to ``config.yml`` (``RUN/nerfstudio_models``) when it is there: nerfstudio's
     ``eval_setup`` reads ``output_dir/experiment/method/timestamp`` as recorded at training time (relative to
     the directory ns-train ran in), so a copied or moved run would be read from its old place while our
-    commands (vote, query) write their results next to the config they were given.
+    commands (vote, query) write their results next to the config they were given. Without a ``load_step`` the
+    newest complete checkpoint is loaded (a truncated latest one is skipped with a warning).
+
+    Args:
+        config_path: the run's ``config.yml``.
+        test_mode: nerfstudio's ``eval_setup`` mode (``test``, ``val`` or ``inference``).
     """
     from nerfstudio.utils.eval_utils import eval_setup
 
@@ -97,6 +102,12 @@ class RunSession:
         query``) goes into its checkpoint so ns-viewer / ns-render see it; through ``safe_io.edit_checkpoint``
         only, because nerfstudio keeps just this one checkpoint: a kill or a full disk mid-write must not take the
         run with it.
+
+        Args:
+            pipeline_entries: pipeline state-dict key → tensor (stored detached, on the CPU).
+
+        Returns:
+            The checkpoint's path.
         """
         path = self.run_dir / self.config.relative_model_dir / f"step-{self.step:09d}.ckpt"
         return safe_io.edit_checkpoint(path, {k: v.detach().cpu() for k, v in pipeline_entries.items()})
