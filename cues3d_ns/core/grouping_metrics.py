@@ -39,7 +39,7 @@ def contingency_table(labels_true, labels_pred):
     """Sparse contingency table.
 
     Args:
-        labels_true: (n,) true labels, any hashable-by-numpy values (e.g. object IDs).
+        labels_true: (n,) true labels, any values ``np.unique`` can sort (e.g. object IDs).
         labels_pred: (n,) predicted labels of the same elements.
 
     Returns:

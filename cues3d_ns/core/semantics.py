@@ -286,7 +286,7 @@ def colorize_panoptic(
         sem: int class map.
         pan_inst: panoptic instance map of the same shape (:func:`panoptic_map`; > 0 = thing).
         num_classes: size of the class palette; None = the largest class in ``sem`` + 1.
-        num_instances: K, so that instance colours match renders with the same K; None = from ``pan_inst``.
+        num_instances: K, the largest instance ID; the instance palette then has K+1 colours (None: from ``pan_inst``).
     """
     stuff_rgb = colorize_semantic(sem, num_classes)
     pan_inst = np.asarray(pan_inst)

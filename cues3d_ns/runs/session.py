@@ -26,8 +26,8 @@ def load_pipeline(config_path: Path, test_mode: TestMode = "inference"):
     The checkpoint is the one next to ``config.yml`` (``RUN/nerfstudio_models``) when it is there: nerfstudio's
     ``eval_setup`` reads ``output_dir/experiment/method/timestamp`` as recorded at training time (relative to
     the directory ns-train ran in), so a copied or moved run would be read from its old place while our
-    commands (vote, query) write their results next to the config they were given. Without a ``load_step`` the
-    newest complete checkpoint is loaded (a truncated latest one is skipped with a warning).
+    commands (vote, query) write their results next to the config they were given. There, without a ``load_step``,
+    the newest complete checkpoint is loaded (a truncated latest one is skipped with a warning).
 
     Args:
         config_path: the run's ``config.yml``.
