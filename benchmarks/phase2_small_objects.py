@@ -19,18 +19,11 @@ import sys
 from pathlib import Path
 from typing import Dict, List
 
-import cv2
 import numpy as np
 
+from cues3d_ns.core.mask_extraction import majority_rendered_ids
 from cues3d_ns.io import layout
-from cues3d_ns.io.label_io import compact_instance_ids
-
-
-def _read(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        sys.exit(f"{path}: missing or unreadable")
-    return img
+from cues3d_ns.io.label_io import compact_instance_ids, read_label_map
 
 
 def small_object_rows(run: Path, scene: Path, max_area: float, max_ids: int = 199) -> List[Dict]:
@@ -59,15 +52,15 @@ def small_object_rows(run: Path, scene: Path, max_area: float, max_ids: int = 19
     area: Dict[int, List[int]] = {}
     obj_class: Dict[int, int] = {}
     for f in np.unique(frame):
-        masks = compact_instance_ids(_read(scene / layout.INSTANCE_DIR / f"{stems[f]}.png"), max_ids)[0].astype(np.int64)
-        gt = _read(gt_dir / layout.GT_INSTANCE_DIR / f"{stems[f]}.png").astype(np.int64)
-        sem = _read(gt_dir / layout.GT_SEMANTIC_DIR / f"{stems[f]}.png").astype(np.int64)
+        masks = compact_instance_ids(read_label_map(scene / layout.INSTANCE_DIR / f"{stems[f]}.png"), max_ids)[0]
+        gt = read_label_map(gt_dir / layout.GT_INSTANCE_DIR / f"{stems[f]}.png", "GT instance map").astype(np.int64)
+        sem = read_label_map(gt_dir / layout.GT_SEMANTIC_DIR / f"{stems[f]}.png", "GT semantic map").astype(np.int64)
         for o, n in zip(*np.unique(gt[gt > 0], return_counts=True)):
             area.setdefault(int(o), []).append(int(n))
             obj_class.setdefault(int(o), int(np.bincount(sem[gt == o]).argmax()))
-        for k in np.flatnonzero(frame == f):
-            covered = gt[masks == mask_id[k]]
-            owner[k] = np.bincount(covered).argmax() if covered.size else -1
+        # each mask's GT object: the one most of its pixels cover (0 = unannotated counts; ties → smaller ID)
+        here = np.flatnonzero(frame == f)
+        owner[here] = majority_rendered_ids(masks, gt, empty=-1)[mask_id[here]]
     rows = []
     for o in sorted(area):
         mean_area = float(np.mean(area[o]))

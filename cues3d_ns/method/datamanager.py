@@ -49,26 +49,24 @@ def sample_labelled_pixels(label_map: torch.Tensor, num: int, generator: torch.G
             rays as the wall (the Hungarian cost is per mask, not per pixel). ``mixed``: half the rays each way, so
             small masks are seen every step and large ones keep rays in proportion to their area.
     """
-    if mode == "mixed":
-        half = num // 2
-        parts = [sample_labelled_pixels(label_map, half, generator, "pixels"),
-                 sample_labelled_pixels(label_map, num - half, generator, "masks")]
-        return None if parts[0] is None else torch.cat(parts, dim=0)
     flat = label_map.reshape(-1).long()
     idx = torch.nonzero(flat > 0, as_tuple=False)[:, 0]
     if idx.numel() == 0:
         return None
-    if mode == "pixels":
-        pick = idx[torch.randint(0, idx.numel(), (num,), generator=generator)]
-    else:
+    # mixed: the per-pixel half is drawn first, then the per-mask half (one scan of the map for both).
+    per_pixel = {"pixels": num, "masks": 0, "mixed": num // 2}[mode]
+    picks = [idx[torch.randint(0, idx.numel(), (per_pixel,), generator=generator)]] if per_pixel else []
+    per_mask = num - per_pixel
+    if per_mask:
         labels = flat[idx]
         order = torch.argsort(labels, stable=True)
-        idx, labels = idx[order], labels[order]
+        by_mask, labels = idx[order], labels[order]
         ids, counts = torch.unique_consecutive(labels, return_counts=True)
         starts = torch.cumsum(counts, 0) - counts
-        which = torch.randint(0, ids.numel(), (num,), generator=generator)
-        offset = (torch.rand(num, generator=generator) * counts[which]).long().clamp(max=counts[which] - 1)
-        pick = idx[starts[which] + offset]
+        which = torch.randint(0, ids.numel(), (per_mask,), generator=generator)
+        offset = (torch.rand(per_mask, generator=generator) * counts[which]).long().clamp(max=counts[which] - 1)
+        picks.append(by_mask[starts[which] + offset])
+    pick = torch.cat(picks) if picks else idx[:0]
     width = label_map.shape[-1]
     return torch.stack([pick // width, pick % width], dim=-1)
 
