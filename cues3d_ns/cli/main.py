@@ -35,6 +35,7 @@ from cues3d_ns.cli.batch import Batch
 from cues3d_ns.cli.convert import ConvertReplica, ConvertScanNet, ConvertScanNetpp
 from cues3d_ns.cli.eval_summary import EvalSummary
 from cues3d_ns.cli.masks import MasksImport, MasksSam
+from cues3d_ns.core.semantics import VoteRule
 from cues3d_ns.io import layout, safe_io
 from cues3d_ns.runs.evaluate import EvalSettings, evaluate_run
 from cues3d_ns.runs.export import ExportSettings, export_points
@@ -204,7 +205,7 @@ class Vote:
     """Class list, one name per line, line 0 'unlabeled' (default: the scene's classes.txt)."""
     stuff: Optional[List[str]] = None
     """Class names treated as stuff (default: wall floor ceiling, the ScanNet convention)."""
-    rule: Optional[Literal["overlap", "iou"]] = None
+    rule: Optional[VoteRule] = None
     """Per-view vote: the class overlapping the instance most (overlap, paper) or of highest IoU (iou); default: the run's --pipeline.vote-rule."""
     clip_checkpoint: Optional[Path] = None
     """'Cues3D (CLIP)': vote with CLIP mask scores instead of semantic maps, from this local weights file."""

@@ -30,7 +30,7 @@ Only numpy here: this module is used by training-time code, by ns-viewer/ns-rend
 from __future__ import annotations
 
 import colorsys
-from typing import Iterable, List, Optional, Sequence, Tuple
+from typing import Iterable, List, Literal, Optional, Sequence, Tuple, get_args
 
 import numpy as np
 
@@ -40,6 +40,7 @@ __all__ = [
     "DEFAULT_STUFF",
     "PANOPTIC_LABEL_DIVISOR",
     "VOTE_RULES",
+    "VoteRule",
     "add_votes",
     "colorize_panoptic",
     "colorize_semantic",
@@ -71,8 +72,9 @@ def _check_ids(array: np.ndarray, upper: int, what: str, view: int) -> None:
         raise ValueError(f"view {view}: {what} map has IDs in [{lo}, {hi}], expected 0..{upper}")
 
 
-VOTE_RULES: Tuple[str, ...] = ("overlap", "iou")
+VoteRule = Literal["overlap", "iou"]
 """Per-view vote rules: ``overlap`` (paper: the class overlapping the instance most), ``iou`` (highest IoU)."""
+VOTE_RULES: Tuple[str, ...] = get_args(VoteRule)
 
 
 def view_votes(

@@ -42,6 +42,7 @@ from cues3d_ns.core.mask_extraction import (
     usable_depth,
 )
 from cues3d_ns.core.palette import colorize_ids
+from cues3d_ns.core.semantics import VoteRule
 from cues3d_ns.data import input_checks
 from cues3d_ns.io import layout, safe_io
 from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
@@ -95,7 +96,7 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Drop connected pieces of a 2D mask smaller than this fraction of the image before back-projection (authors: 50 px at 640x480)."""
     phase2_downscale: int = 1
     """Render phase 2 at 1/N of the training resolution (N x N fewer rays; the 3D masks are voxelized at voxel-size anyway)."""
-    vote_rule: Literal["overlap", "iou"] = "overlap"
+    vote_rule: VoteRule = "overlap"
     """Semantic voting after training: each view's vote goes to the class overlapping the instance most ('overlap', paper Sec. 3.5) or of highest IoU with it ('iou': a small instance spilling onto the table under it still votes its own class)."""
     deterministic: Literal["auto", "on", "off"] = "auto"
     """torch's deterministic algorithms: 'auto' = on for CPU runs (same seed, bit-identical run; without it the hash grids' multi-threaded backward sums in varying order), off on CUDA (tinycudann's hash-grid backward uses atomics either way)."""
