@@ -111,19 +111,21 @@ class Demo:
     """cpu or cuda (default: cuda when available)."""
     layout: Literal["tabletop", "basic"] = "tabletop"
     """Scene layout, as cues3d synth --layout (basic: the 24-object room the README's older demo figures are from)."""
+    seed: int = 0
+    """Seed of the generated scene, as cues3d synth --seed (same room and cameras, other segmenter noise)."""
 
     def main(self) -> None:
         from cues3d_ns.data.synth import generate_scene
 
         scene = self.output / "scene"
         t0 = time.perf_counter()
-        generate_scene(scene, frames=self.frames, layout=self.layout)
+        generate_scene(scene, frames=self.frames, layout=self.layout, seed=self.seed)
         t_synth = time.perf_counter() - t0
         config = train_config(scene, self.output / "runs", max_num_iterations=self.max_num_iterations, device=self.device)
         t1 = time.perf_counter()
         run_dir = run_training(config)
         t_train = time.perf_counter() - t1
-        report = {"scene": str(scene), "run": str(run_dir), "synth_seconds": round(t_synth, 1),
+        report = {"scene": str(scene), "layout": self.layout, "seed": self.seed, "run": str(run_dir), "synth_seconds": round(t_synth, 1),
                   "train_seconds": round(t_train, 1), "iterations": config.max_num_iterations,
                   "seconds_per_iteration": round(t_train / config.max_num_iterations, 3)}
         # Export the labelled point cloud and evaluate (each training view is rendered once for both).
@@ -135,6 +137,7 @@ class Demo:
                       session)
         results = evaluate_run(EvalSettings(load_config=run_dir / "config.yml", gt=scene / layout.GT_DIR), session)
         report.update({"export": str(run_dir / layout.LABELLED_POINTS_FILE), "eval_seconds": round(time.perf_counter() - t2, 1),
+                       "total_seconds": round(time.perf_counter() - t0, 1),
                        "eval": {k: results.get(k) for k in ("2d", "2d_input_semantics", "3d", "grouping")}})
         summary = run_dir / layout.PHASE2_SUMMARY_FILE
         if summary.exists():
