@@ -175,6 +175,10 @@ class Disambiguate:
     """Override the smallest connected piece of a 2D mask kept for back-projection (fraction of the image)."""
     phase2_downscale: Optional[int] = None
     """Override the phase-2 render downscale factor."""
+    phase2_pixel_stride: Optional[int] = None
+    """Override the phase-2 pixel stride of large masks (1 = every mask pixel)."""
+    phase2_full_mask_fraction: Optional[float] = None
+    """Override the mask size (fraction of the image) under which phase 2 renders every pixel of a mask."""
     rejoin_within_groups: Optional[bool] = None
     """Override the all-pairs pass over each group's instances after the tree."""
     min_views_per_instance: Optional[int] = None

@@ -85,7 +85,8 @@ class MaskSet:
         return len(self.points)
 
     def add_frame(self, frame: int, mask_map: np.ndarray, rendered_ids: np.ndarray, points: np.ndarray,
-                  valid: np.ndarray | None = None, voxel_size: float | None = None) -> None:
+                  valid: np.ndarray | None = None, voxel_size: float | None = None,
+                  rendered: np.ndarray | None = None) -> None:
         """Add the masks of one view.
 
         Args:
@@ -96,15 +97,21 @@ class MaskSet:
             voxel_size: if given, keep one point (the voxel mean) per occupied voxel per mask already here, which
                 bounds memory for hundreds of 640x480 views. ``disambiguate`` voxelizes with the same grid, so the
                 occupied voxels are identical; only its count-weighted means become unweighted means of these.
+            rendered: optional (H, W) bool of the pixels that were rendered (:func:`phase2_pixels`); the others
+                neither vote for a mask's rendered ID nor give points, but still count in its area.
         """
         from cues3d_ns.core.disambiguation import voxel_downsample  # local: keep this module importable alone
 
-        majority = majority_rendered_ids(mask_map, rendered_ids)
+        votes_from = mask_map if rendered is None else np.where(rendered, mask_map, 0)
+        majority = majority_rendered_ids(votes_from, rendered_ids)
+        majority = np.pad(majority, (0, max(0, int(mask_map.max(initial=0)) + 1 - len(majority))))
         flat_ids = mask_map.ravel().astype(np.int64)
         flat_pts = points.reshape(-1, 3).astype(np.float32)
         keep = flat_ids > 0
         if valid is not None:
             keep &= valid.ravel()
+        if rendered is not None:
+            keep &= rendered.ravel()
         order = np.argsort(flat_ids[keep], kind="stable")
         ids_sorted = flat_ids[keep][order]
         pts_sorted = flat_pts[keep][order]
@@ -241,6 +248,37 @@ def usable_depth(accumulation: np.ndarray, depth: np.ndarray, expected_depth: np
     if max_depth_gap > 0:
         keep &= np.abs(depth - expected_depth) <= max_depth_gap
     return keep
+
+
+def phase2_pixels(mask_map: np.ndarray, stride: int, full_mask_area: int) -> np.ndarray:
+    """(H, W) bool of the pixels phase 2 renders for one view: no pixel outside the masks, every pixel of a mask
+    smaller than ``full_mask_area``, and one pixel per ``stride`` x ``stride`` cell of the others.
+
+    Why: each mask becomes one point per occupied voxel (5 cm), and at the resolutions NeRFs train at a pixel covers
+    a fraction of a voxel, so a regular subset of a large mask's pixels occupies nearly the same voxels at a
+    fraction of the rays; small masks, whose few voxels would be lost, keep every pixel.
+
+    Args:
+        mask_map: (H, W) int mask label map (0 = no mask).
+        stride: keep pixels with ``row % stride == col % stride == 0`` of the large masks (a large mask that
+            holds no such pixel keeps every pixel); 1 = every mask pixel.
+        full_mask_area: masks with fewer pixels than this keep every pixel.
+
+    Returns:
+        (H, W) bool; ``mask_map > 0`` where it is True.
+    """
+    labelled = mask_map > 0
+    if stride <= 1:
+        return labelled
+    ids = mask_map.astype(np.int64)
+    area = np.bincount(ids.ravel())
+    small = area[ids] < full_mask_area
+    rows, cols = np.indices(mask_map.shape)
+    grid = (rows % stride == 0) & (cols % stride == 0)
+    chosen = labelled & (small | grid)
+    # A large but thin mask can miss every grid pixel: it keeps all of its pixels instead of vanishing.
+    missed = np.bincount(ids[chosen], minlength=len(area))[ids] == 0
+    return chosen | (labelled & missed)
 
 
 def resize_labels(mask_map: np.ndarray, height: int, width: int) -> np.ndarray:

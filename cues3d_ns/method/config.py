@@ -108,6 +108,9 @@ def cues3d_tiny_config() -> Cues3DTrainerConfig:
                 instance_samples_per_ray=8,
             ),
             phase_switch_step=max_steps * 2 // 3,
+            # One pixel in 2x2 of each large mask: the same 5 cm voxels at a quarter of the rays, small masks whole
+            # (tabletop room: phase 2 in 100 s instead of 413 s, same grouping; README "Phase 2 on a pixel subset").
+            phase2_pixel_stride=2,
         ),
         optimizers=_optimizers(max_steps=max_steps * 4, camera_steps=max_steps),
         viewer=ViewerConfig(num_rays_per_chunk=1 << 12),

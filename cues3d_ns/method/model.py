@@ -324,7 +324,8 @@ class Cues3DModel(NerfactoModel):
         return self.render_instance_logits(ray_samples, weights)
 
     @torch.no_grad()
-    def render_depth_and_instances(self, camera: Cameras, num_rays_per_chunk: Optional[int] = None) -> Dict[str, Tensor]:
+    def render_depth_and_instances(self, camera: Cameras, num_rays_per_chunk: Optional[int] = None,
+                                   pixels: Optional[Tensor] = None) -> Dict[str, Tensor]:
         """Depth (median and expected), accumulation, colour, argmax instance ID with its probability, and the 3D
         surface point of every pixel of one camera (for phase 2).
 
@@ -333,15 +334,26 @@ class Cues3DModel(NerfactoModel):
         Args:
             camera: one camera; it should carry the refined pose (see :meth:`refined_train_camera`).
             num_rays_per_chunk: rays per forward pass (default: the config's ``eval_num_rays_per_chunk``).
+            pixels: optional (H, W) bool: render only these pixels (rays through their centres, as a full render's);
+                the maps are 0 elsewhere.
 
         Returns:
             (H, W) maps ``depth`` (distance along the unit ray), ``expected_depth``, ``accumulation``,
             ``instance_confidence``, ``instance_id`` (int32), and (H, W, 3) ``rgb`` and ``points`` (model frame).
         """
-        ray_bundle = camera.generate_rays(camera_indices=0, keep_shape=True)
-        height, width = ray_bundle.origins.shape[:2]
+        height, width = int(camera.height.reshape(-1)[0]), int(camera.width.reshape(-1)[0])
+        if pixels is None:
+            flat = camera.generate_rays(camera_indices=0, keep_shape=True).flatten()
+        else:
+            pixels = torch.as_tensor(pixels, dtype=torch.bool)
+            if not pixels.any():  # a view without masks: nothing to render
+                zeros = {k: torch.zeros(height, width) for k in ("depth", "expected_depth", "accumulation",
+                                                                  "instance_confidence")}
+                return {**zeros, "rgb": torch.zeros(height, width, 3), "points": torch.zeros(height, width, 3),
+                        "instance_id": torch.zeros(height, width, dtype=torch.int32)}
+            coords = torch.nonzero(pixels).float() + 0.5  # (y, x) of pixel centres, as Cameras.get_image_coords
+            flat = camera.generate_rays(camera_indices=0, coords=coords)
         chunk = num_rays_per_chunk or self.config.eval_num_rays_per_chunk
-        flat = ray_bundle.flatten()
         depths, expected, ids, points, accs, confs, rgbs = [], [], [], [], [], [], []
         was_training = self.training
         self.eval()
@@ -360,15 +372,17 @@ class Cues3DModel(NerfactoModel):
                 points.append((rays.origins + rays.directions * depth).cpu())
         finally:
             self.train(was_training)
-        return {
-            "depth": torch.cat(depths).view(height, width),
-            "expected_depth": torch.cat(expected).view(height, width),
-            "accumulation": torch.cat(accs).view(height, width),
-            "instance_confidence": torch.cat(confs).view(height, width),
-            "rgb": torch.cat(rgbs).view(height, width, 3),
-            "instance_id": torch.cat(ids).view(height, width),
-            "points": torch.cat(points).view(height, width, 3),
-        }
+        flat_maps = {"depth": depths, "expected_depth": expected, "accumulation": accs, "instance_confidence": confs,
+                     "rgb": rgbs, "instance_id": ids, "points": points}
+        maps = {}
+        for name, parts in flat_maps.items():
+            values = torch.cat(parts).reshape(len(flat), -1)
+            if pixels is not None:  # scatter the rendered pixels into a full map, 0 elsewhere
+                full = values.new_zeros((height * width, values.shape[1]))
+                full[pixels.reshape(-1)] = values
+                values = full
+            maps[name] = values.view(height, width, -1).squeeze(-1) if values.shape[1] == 1 else values.view(height, width, -1)
+        return maps
 
     def refined_train_camera(self, cameras: Cameras, index: int) -> Cameras:
         """Training camera ``index`` with the camera optimizer's learned pose correction applied."""

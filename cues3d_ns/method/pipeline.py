@@ -38,6 +38,7 @@ from cues3d_ns.core.mask_extraction import (
     erode_masks,
     majority_rendered_ids,
     mask_gt_objects,
+    phase2_pixels,
     resize_labels,
     usable_depth,
 )
@@ -96,6 +97,10 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Drop connected pieces of a 2D mask smaller than this fraction of the image before back-projection (authors: 50 px at 640x480)."""
     phase2_downscale: int = 1
     """Render phase 2 at 1/N of the training resolution (N x N fewer rays; the 3D masks are voxelized at voxel-size anyway)."""
+    phase2_pixel_stride: int = 1
+    """Phase 2 renders one pixel per N x N cell of each 2D mask (masks under phase2-full-mask-fraction of the image: every pixel); 1 = every mask pixel. Pixels outside the masks are never rendered."""
+    phase2_full_mask_fraction: float = 0.01
+    """Masks smaller than this fraction of the image keep every pixel under phase2-pixel-stride (a small object's few voxels)."""
     vote_rule: VoteRule = "overlap"
     """Semantic voting after training: each view's vote goes to the class overlapping the instance most ('overlap', paper Sec. 3.5) or of highest IoU with it ('iou': a small instance spilling onto the table under it still votes its own class)."""
     deterministic: Literal["auto", "on", "off"] = "auto"
@@ -219,17 +224,21 @@ class Cues3DPipeline(VanillaPipeline):
                 camera = self.model.refined_train_camera(cameras, i)
                 if self.config.phase2_downscale > 1:
                     camera.rescale_output_resolution(1.0 / self.config.phase2_downscale)
-                rendered = {k: v.numpy() for k, v in self.model.render_depth_and_instances(camera).items()}
-                height, width = rendered["depth"].shape
+                height, width = int(camera.height.reshape(-1)[0]), int(camera.width.reshape(-1)[0])
                 mask_map = mask_maps[i]
+                small_map = resize_labels(mask_map, height, width)
+                # Only mask pixels become points, so only they are rendered (preview views: every pixel, for the RGB).
+                pixels = None if i in preview else phase2_pixels(
+                    small_map, self.config.phase2_pixel_stride, round(self.config.phase2_full_mask_fraction * small_map.size))
+                rendered = {k: v.numpy() for k, v in self.model.render_depth_and_instances(camera, pixels=pixels).items()}
                 # Which pixels become points: pieces and boundaries filtered at the input resolution, then the depth.
                 points_from = drop_small_pieces(mask_map, round(self.config.min_piece_fraction * mask_map.size))
                 points_from = erode_masks(points_from, self.config.mask_erosion)
                 valid = resize_labels(points_from, height, width) > 0
                 valid &= usable_depth(rendered["accumulation"], rendered["depth"], rendered["expected_depth"],
                                       self.config.min_accumulation, self.config.max_depth_gap * scale)
-                small_map = resize_labels(mask_map, height, width)
-                masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel)
+                masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel,
+                                rendered=pixels)
                 if i in preview:
                     lut = majority_rendered_ids(small_map, rendered["instance_id"])
                     lut = np.pad(lut, (0, max(0, int(mask_map.max(initial=0)) + 1 - len(lut))))

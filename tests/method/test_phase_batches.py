@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from cues3d_ns.core.mask_extraction import drop_small_pieces, erode_masks, resize_labels, usable_depth
+from cues3d_ns.core.mask_extraction import (
+    MaskSet,
+    drop_small_pieces,
+    erode_masks,
+    phase2_pixels,
+    resize_labels,
+    usable_depth,
+)
 from cues3d_ns.method.datamanager import sample_labelled_pixels
 
 
@@ -116,6 +123,22 @@ def test_phase3_uses_the_all_image_batch_with_cross_entropy(pipeline):
         pipeline.labels.phase.fill_(1)
 
 
+def test_a_pixel_subset_render_equals_the_full_render_on_those_pixels(pipeline):
+    cameras = pipeline.datamanager.train_dataset.cameras
+    camera = pipeline.model.refined_train_camera(cameras, 3)
+    full = pipeline.model.render_depth_and_instances(camera)
+    pixels = torch.zeros(48, 64, dtype=torch.bool)
+    pixels[5:30:2, 7:60:3] = True
+    pixels[40, 63] = True
+    part = pipeline.model.render_depth_and_instances(camera, num_rays_per_chunk=37, pixels=pixels)
+    for name, value in full.items():
+        assert part[name].shape == value.shape, name
+        assert torch.allclose(part[name][pixels].float(), value[pixels].float(), atol=1e-5), name
+        assert not part[name][~pixels].any(), name  # 0 where nothing was rendered
+    empty = pipeline.model.render_depth_and_instances(camera, pixels=torch.zeros(48, 64, dtype=torch.bool))
+    assert all(not v.any() and v.shape == full[k].shape for k, v in empty.items())
+
+
 def test_threshold_units(pipeline):
     """'model': thresholds are nerfstudio scene units (the paper); 'metres': scaled by the dataparser's scale."""
     scale = float(pipeline.datamanager.train_dataparser_outputs.dataparser_scale)
@@ -167,3 +190,38 @@ def test_resize_labels_is_nearest_neighbour():
     small = resize_labels(m, 2, 2)
     assert small.shape == (2, 2) and set(small.ravel()) <= set(m.ravel())
     assert resize_labels(m, 4, 4) is m
+
+
+def test_phase2_pixels_keep_small_masks_whole_and_a_grid_of_large_ones():
+    m = np.zeros((40, 50), dtype=np.int32)
+    m[:, :30] = 7  # 1,200 px: one pixel per 2x2 cell
+    m[35:39, 45:49] = 3  # 16 px: every pixel
+    m[21, 32:48] = 5  # 16 px thin line on an odd row: no grid pixel, but small → whole anyway
+    m[1, :] = np.where(m[1, :] == 0, 9, m[1, :])  # 20 px on row 1 (odd): no grid pixel → whole although large
+    sel = phase2_pixels(m, stride=2, full_mask_area=17)
+    assert not sel[m == 0].any()
+    assert sel[m == 3].all() and sel[m == 5].all() and sel[m == 9].all()
+    big = sel[:, :30] & (m[:, :30] == 7)
+    assert big.sum() == 20 * 15  # its even-row, even-column pixels
+    assert phase2_pixels(m, stride=1, full_mask_area=17).sum() == (m > 0).sum()
+
+
+def test_add_frame_counts_only_rendered_pixels_but_keeps_the_area():
+    m = np.zeros((4, 6), dtype=np.int32)
+    m[:, :3] = 1
+    m[:, 3:] = 2
+    ids = np.zeros((4, 6), dtype=np.int32)
+    ids[:, :3] = 4
+    ids[:, 3:] = 8
+    ids[0, 3:] = 5  # mask 2's majority is 8 over all pixels, 5 over the rendered ones below
+    rendered = np.zeros((4, 6), dtype=bool)
+    rendered[:, :3] = True
+    rendered[0, 3:] = True
+    rendered[1, 3] = True
+    pts = np.arange(72, dtype=np.float32).reshape(4, 6, 3)
+    full, part = MaskSet(), MaskSet()
+    full.add_frame(0, m, ids, pts)
+    part.add_frame(0, m, ids, pts, rendered=rendered)
+    assert full.group_ids == [4, 8] and part.group_ids == [4, 5]
+    assert full.area == part.area == [12, 12]
+    assert [len(p) for p in part.points] == [12, 4]

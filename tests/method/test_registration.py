@@ -106,7 +106,9 @@ def test_presets_match_configs_readme():
     pd, td = paper.pipeline.datamanager, tiny.pipeline.datamanager
     assert (pd.instance_rays_per_batch, td.instance_rays_per_batch) == (4096, 512)
     assert (paper.pipeline.threshold_units, tiny.pipeline.threshold_units) == ("model", "model")
+    assert (paper.pipeline.phase2_pixel_stride, tiny.pipeline.phase2_pixel_stride) == (1, 2)
     text = (Path(__file__).parents[2] / "configs" / "README.md").read_text()
+    assert "| phase-2 pixels back-projected | every mask pixel (paper) | one per 2×2 of masks ≥ 1 % of the image, smaller masks whole |" in text
     assert "| phase-1 instance rays per step (one image) | 4,096 | 512 |" in text
     assert "| iterations / phase switch | 30,000 / 20,000 | 1,500 / 1,000" in text
 
