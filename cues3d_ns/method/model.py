@@ -34,6 +34,21 @@ from cues3d_ns.method.state import PHASE_HUNGARIAN, SemanticState
 from cues3d_ns.method.viewer_controls import InstanceViewerControls
 
 
+class InfNormContraction(SceneContraction):
+    """Nerfacto's L-inf scene contraction with the norm taken as ``abs().amax()``.
+
+    Same values as ``torch.linalg.norm(ord=inf)`` (the max of the absolute coordinates either way), which on CPU is
+    ~20x slower in torch 2.x and was 12 % of a cues3d-tiny render (profiled). Gaussians and other orders go to
+    nerfstudio's implementation. No parameters, so checkpoints are unchanged.
+    """
+
+    def forward(self, positions):
+        if self.order != float("inf") or not isinstance(positions, Tensor):
+            return super().forward(positions)
+        mag = positions.abs().amax(dim=-1, keepdim=True)
+        return torch.where(mag < 1, positions, (2 - (1 / mag)) * (positions / mag))
+
+
 class _LazyLPIPS:
     """LPIPS built on first use, and NaN (with one warning) when its weights can't be had.
 
@@ -106,12 +121,14 @@ class Cues3DModel(NerfactoModel):
     config: Cues3DModelConfig
 
     def populate_modules(self) -> None:
-        # Build Nerfacto without its eager, network-fetching LPIPS; ours is built on first use.
-        with mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None):
+        # Build Nerfacto without its eager, network-fetching LPIPS (ours is built on first use), and with the faster
+        # form of its own contraction for the field and the proposal networks.
+        with mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None), \
+                mock.patch("nerfstudio.models.nerfacto.SceneContraction", InfNormContraction):
             super().populate_modules()
         self.lpips = _LazyLPIPS()
 
-        scene_contraction = None if self.config.disable_scene_contraction else SceneContraction(order=float("inf"))
+        scene_contraction = None if self.config.disable_scene_contraction else InfNormContraction(order=float("inf"))
         self.instance_field = InstanceField(
             num_instances=self.config.num_instances,
             num_layers=self.config.instance_hidden_layers + 1,

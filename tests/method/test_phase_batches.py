@@ -123,6 +123,14 @@ def test_phase3_uses_the_all_image_batch_with_cross_entropy(pipeline):
         pipeline.labels.phase.fill_(1)
 
 
+def test_field_proposals_and_instance_field_use_the_fast_contraction(pipeline):
+    from cues3d_ns.method.model import InfNormContraction
+
+    model = pipeline.model
+    fields = [model.field, model.instance_field, *model.proposal_networks]
+    assert all(type(f.spatial_distortion) is InfNormContraction for f in fields)
+
+
 def test_a_pixel_subset_render_equals_the_full_render_on_those_pixels(pipeline):
     cameras = pipeline.datamanager.train_dataset.cameras
     camera = pipeline.model.refined_train_camera(cameras, 3)
