@@ -23,6 +23,8 @@ def main() -> None:
     parser.add_argument("--load-config", type=Path, required=True, help="the run's config.yml")
     parser.add_argument("--scene", type=Path, default=None, help="scene folder (default: the run's --data)")
     parser.add_argument("--views", type=int, nargs="+", default=[0, 25, 50], help="training-view indices")
+    parser.add_argument("--per-class", action="store_true",
+                        help="also one line per GT class of each view (needs <scene>/gt/semantic and gt/classes.json)")
     args = parser.parse_args()
 
     from cues3d_ns.runs.session import load_pipeline
@@ -32,8 +34,14 @@ def main() -> None:
     dataset = pipeline.datamanager.train_dataset
     names = dataset._dataparser_outputs.image_filenames
     metres = 1.0 / pipeline.scene_scale()
-    print(f"{'view':>12} | GT median z (m) | rendered median z (m) | median |error| (m) | <5 cm | <10 cm | accumulation")
-    print("-" * 108)
+    class_names = {}
+    if args.per_class:
+        import json
+
+        class_names = {int(c["id"]): c["name"] for c in json.loads((scene / "gt" / "classes.json").read_text())}
+    print(f"{'view':>12} | GT median z (m) | rendered median z (m) | median |error| (m) | <5 cm | <10 cm | "
+          f"90th pct |error| (m) | accumulation")
+    print("-" * 131)
     for i in args.views:
         stem = Path(names[i]).stem
         gt_path = scene / "gt" / "depth" / f"{stem}.png"
@@ -53,7 +61,15 @@ def main() -> None:
         err = np.abs(z - gt)[valid]
         acc = float(out["accumulation"].mean())
         print(f"{stem:>12} | {np.median(gt[valid]):15.2f} | {np.median(z[valid]):21.2f} | {np.median(err):18.2f} | "
-              f"{(err < 0.05).mean():5.0%} | {(err < 0.10).mean():6.0%} | {acc:12.2f}")
+              f"{(err < 0.05).mean():5.0%} | {(err < 0.10).mean():6.0%} | {np.quantile(err, 0.9):20.2f} | {acc:12.2f}")
+        if args.per_class:
+            sem = cv2.imread(str(scene / "gt" / "semantic" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)[valid]
+            full_err = np.abs(z - gt)[valid]
+            for c in np.unique(sem):
+                e = full_err[sem == c]
+                print(f"{'':>4}{class_names.get(int(c), c):>8} | {(sem == c).mean():5.0%} of the pixels | median "
+                      f"|error| {np.median(e):6.2f} m | <10 cm {(e < 0.10).mean():4.0%} | signed median "
+                      f"{np.median((z - gt)[valid][sem == c]):+6.2f} m")
 
 
 if __name__ == "__main__":

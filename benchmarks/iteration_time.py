@@ -11,6 +11,7 @@ VanillaDataManager, so the difference is the instance head and its loss. Also ti
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import tempfile
 import time
@@ -43,9 +44,13 @@ def _nerfacto_like(config):
     return config
 
 
-def _time_trainer(config, steps: int, warmup: int, phase: int | None = None) -> list[float]:
+def _time_trainer(config, steps: int, warmup: int, phase: int | None = None,
+                  contraction: type | None = None) -> list[float]:
     # Nerfacto would download AlexNet for LPIPS at construction; the benchmark never evaluates.
-    with mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None):
+    patches = [mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None)]
+    if contraction is not None:  # Nerfacto built with cues3d's (same-valued, faster) contraction
+        patches.append(mock.patch("nerfstudio.models.nerfacto.SceneContraction", contraction))
+    with patches[0], (patches[1] if len(patches) > 1 else contextlib.nullcontext()):
         trainer = config.setup(local_rank=0, world_size=1)
         trainer.setup()
     if phase is not None:
@@ -80,21 +85,27 @@ def main() -> None:
     def tiny():
         return train_config(scene, tmp / "runs", method="cues3d-tiny", device=args.device)
 
+    from cues3d_ns.method.model import InfNormContraction
+
     rows = []
     t_base, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup)
     rows.append(("nerfacto, cues3d-tiny sampling", t_base))
+    t_fast, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup, contraction=InfNormContraction)
+    rows.append(("  the same, cues3d's contraction", t_fast))
     t_p1, trainer = _time_trainer(tiny(), args.steps, args.warmup, phase=1)
     rows.append(("cues3d-tiny phase 1 (Hungarian)", t_p1))
     t_p3, _ = _time_trainer(tiny(), args.steps, args.warmup, phase=3)
     rows.append(("cues3d-tiny phase 3 (cross-entropy)", t_p3))
 
-    base = statistics.median(t_base)
+    base, fast = statistics.median(t_base), statistics.median(t_fast)
     print(f"\ndevice={args.device} threads={torch.get_num_threads()} steps={args.steps} (after {args.warmup} warm-up) "
           f"rays/step={tiny().pipeline.datamanager.train_num_rays_per_batch}")
-    print(f"{'configuration':40s} {'median ms/step':>15s} {'mean ms/step':>13s} {'vs nerfacto':>12s}")
+    print(f"{'configuration':40s} {'median ms/step':>15s} {'mean ms/step':>13s} {'vs nerfacto':>12s} "
+          f"{'vs same contraction':>20s}")
     for name, t in rows:
         med = statistics.median(t)
-        print(f"{name:40s} {med * 1e3:15.1f} {statistics.mean(t) * 1e3:13.1f} {med / base - 1:+11.0%}")
+        print(f"{name:40s} {med * 1e3:15.1f} {statistics.mean(t) * 1e3:13.1f} {med / base - 1:+11.0%} "
+              f"{med / fast - 1:+19.0%}")
 
     pipeline = trainer.pipeline
     cams = pipeline.datamanager.train_dataset.cameras
@@ -107,6 +118,21 @@ def main() -> None:
     per_view = statistics.median(render_times)
     print(f"{'phase-2 render (depth + instance) per view':40s} {per_view * 1e3:15.1f} ms  "
           f"({px / per_view:,.0f} rays/s, {len(cams)} views → {per_view * len(cams):.0f} s)")
+    # What phase 2 renders with the preset's pixel stride: the mask pixels of a grid, small masks whole.
+    from cues3d_ns.core.mask_extraction import phase2_pixels
+
+    maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
+    config = pipeline.config
+    subset_times, rays = [], []
+    for i in range(args.render_views):
+        pixels = phase2_pixels(maps[i], config.phase2_pixel_stride, round(config.phase2_full_mask_fraction * maps[i].size))
+        t0 = time.perf_counter()
+        pipeline.model.render_depth_and_instances(pipeline.model.refined_train_camera(cams, i), pixels=pixels)
+        subset_times.append(time.perf_counter() - t0)
+        rays.append(int(pixels.sum()))
+    per_view = statistics.median(subset_times)
+    print(f"{f'  pixel subset (stride {config.phase2_pixel_stride})':40s} {per_view * 1e3:15.1f} ms  "
+          f"({statistics.mean(rays) / px:.0%} of the pixels, {len(cams)} views → {per_view * len(cams):.0f} s)")
 
 
 if __name__ == "__main__":

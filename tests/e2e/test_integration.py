@@ -248,12 +248,14 @@ def test_depth_error_benchmark_prints_its_table(trained):
     """The README's `python benchmarks/depth_error.py --load-config RUN/config.yml` on the tiny run."""
     run_dir, _ = trained
     script = Path(__file__).parents[2] / "benchmarks" / "depth_error.py"
-    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--views", "0", "3"])
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--views", "0", "3", "--per-class"])
     rows = [line for line in proc.stdout.splitlines() if re.match(r"\s*frame_\d+ \|", line)]
     assert len(rows) == 2
     gt_median = float(rows[0].split("|")[1])
     assert 0.5 < gt_median < 10.0  # metres: the generated room, not model units
     assert all(0.0 <= float(r.split("|")[-1]) <= 1.0 for r in rows)  # accumulation
+    assert all(float(r.split("|")[-2]) >= float(r.split("|")[3]) for r in rows)  # 90th percentile ≥ median
+    assert re.search(r"^\s+wall \|", proc.stdout, re.M)  # per-class lines (the room always shows a wall)
 
 
 def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained, tmp_path):
