@@ -58,18 +58,18 @@ def main() -> None:
         ray_per_z = np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
         z = out["depth"][..., 0].cpu().numpy() * metres / ray_per_z
         valid = gt > 0
-        err = np.abs(z - gt)[valid]
+        signed = (z - gt)[valid]
+        err = np.abs(signed)
         acc = float(out["accumulation"].mean())
         print(f"{stem:>12} | {np.median(gt[valid]):15.2f} | {np.median(z[valid]):21.2f} | {np.median(err):18.2f} | "
               f"{(err < 0.05).mean():5.0%} | {(err < 0.10).mean():6.0%} | {np.quantile(err, 0.9):20.2f} | {acc:12.2f}")
         if args.per_class:
             sem = cv2.imread(str(scene / "gt" / "semantic" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)[valid]
-            full_err = np.abs(z - gt)[valid]
             for c in np.unique(sem):
-                e = full_err[sem == c]
-                print(f"{'':>4}{class_names.get(int(c), c):>8} | {(sem == c).mean():5.0%} of the pixels | median "
-                      f"|error| {np.median(e):6.2f} m | <10 cm {(e < 0.10).mean():4.0%} | signed median "
-                      f"{np.median((z - gt)[valid][sem == c]):+6.2f} m")
+                here = sem == c
+                print(f"{'':>4}{class_names.get(int(c), c):>8} | {here.mean():5.0%} of the pixels | median "
+                      f"|error| {np.median(err[here]):6.2f} m | <10 cm {(err[here] < 0.10).mean():4.0%} | signed median "
+                      f"{np.median(signed[here]):+6.2f} m")
 
 
 if __name__ == "__main__":

@@ -47,10 +47,10 @@ def _nerfacto_like(config):
 def _time_trainer(config, steps: int, warmup: int, phase: int | None = None,
                   contraction: type | None = None) -> list[float]:
     # Nerfacto would download AlexNet for LPIPS at construction; the benchmark never evaluates.
-    patches = [mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None)]
-    if contraction is not None:  # Nerfacto built with cues3d's (same-valued, faster) contraction
-        patches.append(mock.patch("nerfstudio.models.nerfacto.SceneContraction", contraction))
-    with patches[0], (patches[1] if len(patches) > 1 else contextlib.nullcontext()):
+    no_lpips = mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None)
+    # contraction: build Nerfacto with cues3d's (same-valued, faster) contraction instead of nerfstudio's
+    with no_lpips, (mock.patch("nerfstudio.models.nerfacto.SceneContraction", contraction) if contraction
+                    else contextlib.nullcontext()):
         trainer = config.setup(local_rank=0, world_size=1)
         trainer.setup()
     if phase is not None:

@@ -398,7 +398,8 @@ class Cues3DModel(NerfactoModel):
                 full = values.new_zeros((height * width, values.shape[1]))
                 full[pixels.reshape(-1)] = values
                 values = full
-            maps[name] = values.view(height, width, -1).squeeze(-1) if values.shape[1] == 1 else values.view(height, width, -1)
+            image = values.view(height, width, -1)
+            maps[name] = image.squeeze(-1) if image.shape[-1] == 1 else image
         return maps
 
     def refined_train_camera(self, cameras: Cameras, index: int) -> Cameras:
