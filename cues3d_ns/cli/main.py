@@ -173,6 +173,10 @@ class Disambiguate:
     """Override the erosion of 2D masks before back-projection (pixels)."""
     min_piece_fraction: Optional[float] = None
     """Override the smallest connected piece of a 2D mask kept for back-projection (fraction of the image)."""
+    mask_cluster_cell: Optional[float] = None
+    """Override the cell (threshold-units) of the per-mask 3D clusters (0 = keep every point)."""
+    mask_cluster_min_share: Optional[float] = None
+    """Override the share of the largest cluster a mask's 3D cluster needs to be kept."""
     phase2_downscale: Optional[int] = None
     """Override the phase-2 render downscale factor."""
     phase2_pixel_stride: Optional[int] = None

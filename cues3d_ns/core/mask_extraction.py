@@ -86,7 +86,8 @@ class MaskSet:
 
     def add_frame(self, frame: int, mask_map: np.ndarray, rendered_ids: np.ndarray, points: np.ndarray,
                   valid: np.ndarray | None = None, voxel_size: float | None = None,
-                  rendered: np.ndarray | None = None) -> None:
+                  rendered: np.ndarray | None = None, cluster_cell: float = 0.0,
+                  cluster_min_share: float = 0.5) -> None:
         """Add the masks of one view.
 
         Args:
@@ -99,6 +100,8 @@ class MaskSet:
                 occupied voxels are identical; only its count-weighted means become unweighted means of these.
             rendered: optional (H, W) bool of the pixels that were rendered (:func:`phase2_pixels`); the others
                 neither vote for a mask's rendered ID nor give points, but still count in its area.
+            cluster_cell, cluster_min_share: when ``cluster_cell`` > 0, each mask keeps only the points of its
+                :func:`dominant_clusters` (before the voxel down-sampling).
         """
         from cues3d_ns.core.disambiguation import voxel_downsample  # local: keep this module importable alone
 
@@ -120,6 +123,8 @@ class MaskSet:
         areas = np.bincount(flat_ids, minlength=len(majority))
         for t, s, e in zip(present.tolist(), starts.tolist(), ends.tolist()):
             pts = pts_sorted[s:e]
+            if cluster_cell > 0:
+                pts = pts[dominant_clusters(pts, cluster_cell, cluster_min_share)]
             if voxel_size:
                 pts = voxel_downsample(pts, voxel_size).astype(np.float32)
             self.points.append(pts)
@@ -248,6 +253,65 @@ def usable_depth(accumulation: np.ndarray, depth: np.ndarray, expected_depth: np
     if max_depth_gap > 0:
         keep &= np.abs(depth - expected_depth) <= max_depth_gap
     return keep
+
+
+def dominant_clusters(points: np.ndarray, cell: float, min_share: float = 0.5) -> np.ndarray:
+    """(Q,) bool of the points of one mask that lie in its dominant 3D clusters.
+
+    The points are binned into a grid of edge ``cell``; occupied cells that touch (26-neighbourhood) form one cluster.
+    A cluster is kept when it holds at least ``min_share`` x the points of the mask's largest cluster. Why: around a
+    small object the rendered depth of a mask's border pixels is often the wall or floor behind it, a metre or more
+    away. Those pixels are few, but spread over many 5 cm voxels, and the tree's half-overlap rule counts voxels: on the
+    tabletop room a toy's views ended up in 6 instances because such tails outnumbered the toy's own 2-3 voxels. The
+    background tail is a separate cluster with fewer points than the object and is dropped; an object's own surface,
+    sampled densely, stays one cluster (a cell a few voxels wide bridges the gaps of sparsely sampled far surfaces).
+
+    Args:
+        points: (Q, 3) points of one mask; non-finite points are never kept.
+        cell: grid edge, same units as ``points``; <= 0 keeps every finite point.
+        min_share: clusters with fewer points than this x the largest cluster's are dropped (0 keeps all, 1 keeps
+            the largest and its ties).
+
+    Returns:
+        (Q,) bool.
+    """
+    from scipy.sparse import coo_matrix  # local: scipy only where the filter runs
+    from scipy.sparse.csgraph import connected_components
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    finite = np.isfinite(points).all(axis=1)
+    if cell <= 0 or finite.sum() <= 1:
+        return finite
+    keys = np.floor(points[finite] / cell).astype(np.int64)
+    # Rank-compress each axis with gaps > 1 shortened to 2: adjacency (|difference| <= 1 per axis) is unchanged and
+    # packed keys stay small whatever the extent (a far floater would otherwise overflow the packing).
+    for axis in range(3):
+        values, inverse = np.unique(keys[:, axis], return_inverse=True)
+        steps = np.minimum(np.diff(values), 2)
+        keys[:, axis] = np.concatenate(([1], 1 + np.cumsum(steps)))[inverse.reshape(-1)]
+    dims = keys.max(axis=0) + 2
+    packed = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    cells, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
+    rows, cols = [], []
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                offset = (dx * dims[1] + dy) * dims[2] + dz
+                if offset <= 0:  # each neighbour pair once
+                    continue
+                j = np.searchsorted(cells, cells + offset)
+                j[j >= len(cells)] = 0
+                hit = cells[j] == cells + offset
+                rows.append(np.flatnonzero(hit))
+                cols.append(j[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r), dtype=np.int8), (r, c)), shape=(len(cells), len(cells)))
+    _, cluster = connected_components(graph, directed=False)
+    size = np.bincount(cluster, weights=counts)
+    keep_cell = size[cluster] >= min_share * size.max()
+    out = np.zeros(len(points), dtype=bool)
+    out[np.flatnonzero(finite)] = keep_cell[inverse.reshape(-1)]
+    return out
 
 
 def phase2_pixels(mask_map: np.ndarray, stride: int, full_mask_area: int) -> np.ndarray:

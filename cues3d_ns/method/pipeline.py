@@ -95,6 +95,10 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Shrink each 2D mask by this many pixels before back-projection (boundary pixels often carry the depth behind)."""
     min_piece_fraction: float = 50 / (640 * 480)
     """Drop connected pieces of a 2D mask smaller than this fraction of the image before back-projection (authors: 50 px at 640x480)."""
+    mask_cluster_cell: float = 0.3
+    """Each mask keeps only its dominant 3D clusters: its points are binned into cells of this edge (threshold-units), touching cells form a cluster, and clusters with fewer points than mask-cluster-min-share x the largest are dropped, i.e. the depth of the wall behind a small object's border (beyond the paper; 0 = off, every point)."""
+    mask_cluster_min_share: float = 0.5
+    """Clusters of a mask's 3D points holding fewer points than this x its largest cluster are dropped (mask-cluster-cell)."""
     phase2_downscale: int = 1
     """Render phase 2 at 1/N of the training resolution (N x N fewer rays; the 3D masks are voxelized at voxel-size anyway)."""
     phase2_pixel_stride: int = 1
@@ -238,7 +242,8 @@ class Cues3DPipeline(VanillaPipeline):
                 valid &= usable_depth(rendered["accumulation"], rendered["depth"], rendered["expected_depth"],
                                       self.config.min_accumulation, self.config.max_depth_gap * scale)
                 masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel,
-                                rendered=pixels)
+                                rendered=pixels, cluster_cell=self.config.mask_cluster_cell * scale,
+                                cluster_min_share=self.config.mask_cluster_min_share)
                 if i in preview:
                     lut = majority_rendered_ids(small_map, rendered["instance_id"])
                     lut = np.pad(lut, (0, max(0, int(mask_map.max(initial=0)) + 1 - len(lut))))

@@ -2,7 +2,13 @@
 
 import numpy as np
 
-from cues3d_ns.core.mask_extraction import MaskSet, corrected_maps, majority_rendered_ids, mask_gt_objects
+from cues3d_ns.core.mask_extraction import (
+    MaskSet,
+    corrected_maps,
+    dominant_clusters,
+    majority_rendered_ids,
+    mask_gt_objects,
+)
 
 
 def test_majority_rendered_ids_takes_the_largest_overlap_and_the_smaller_id_on_ties():
@@ -97,3 +103,55 @@ def test_mask_gt_objects_is_the_majority_gt_instance_or_minus_one():
     gt = [np.array([[4, 4, 0, 0]]), np.array([[0, 6, 6, 6]])]
     ms = MaskSet(points=[np.zeros((1, 3))] * 3, group_ids=[0, 0, 0], frame=[0, 0, 1], mask_id=[1, 2, 1], area=[2, 2, 3])
     assert mask_gt_objects(ms, maps, gt).tolist() == [4, -1, 6]
+
+
+def _toy_with_tail(rng):
+    """A 10 cm toy sampled by 60 pixels, and 20 border pixels whose depth is the wall 1 m behind (spread out)."""
+    toy = rng.uniform(0.0, 0.1, size=(60, 3))
+    tail = np.column_stack([rng.uniform(-0.5, 0.5, 20), rng.uniform(-0.5, 0.5, 20), np.full(20, 1.1)])
+    return np.concatenate([toy, tail])
+
+
+def test_dominant_clusters_drops_the_background_tail_behind_a_small_object():
+    pts = _toy_with_tail(np.random.default_rng(0))
+    keep = dominant_clusters(pts, cell=0.3, min_share=0.5)
+    assert keep[:60].all() and not keep[60:].any()
+    # voxelized at 5 cm the tail holds more voxels than the toy: that is what spoiled the half-overlap rule
+    toy_vox = len(np.unique(np.floor(pts[:60] / 0.05), axis=0))
+    tail_vox = len(np.unique(np.floor(pts[60:] / 0.05), axis=0))
+    assert tail_vox > toy_vox
+
+
+def test_dominant_clusters_keeps_touching_cells_and_clusters_above_the_share():
+    # two clusters 2 m apart: 30 and 20 points; a chain of points 0.25 apart is one cluster with cell 0.3
+    a = np.column_stack([np.arange(30) * 0.25, np.zeros(30), np.zeros(30)])
+    b = np.array([[20.0, 0.0, 0.0]]) + np.column_stack([np.zeros(20), np.arange(20) * 0.01, np.zeros(20)])
+    pts = np.concatenate([a, b])
+    assert dominant_clusters(pts, 0.3, 0.5).all()  # 20 >= 0.5 * 30
+    keep = dominant_clusters(pts, 0.3, 0.7)  # 20 < 0.7 * 30
+    assert keep[:30].all() and not keep[30:].any()
+    # diagonal neighbours (26-neighbourhood) touch: (0,0,0) and (0.35, 0.35, 0.35) sit in cells (0,0,0), (1,1,1)
+    diag = np.array([[0.01, 0.01, 0.01], [0.35, 0.35, 0.35], [5.0, 5.0, 5.0]])
+    assert dominant_clusters(diag, 0.3, 0.6).tolist() == [True, True, False]
+
+
+def test_dominant_clusters_off_non_finite_and_far_points():
+    pts = np.array([[0.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.1, 0.0, 0.0], [1e9, -1e9, 1e9]])
+    assert dominant_clusters(pts, 0.0).tolist() == [True, False, True, True]  # cell 0: off (finite points only)
+    assert dominant_clusters(pts, 0.3, 0.6).tolist() == [True, False, True, False]  # no overflow at 1e9
+    assert dominant_clusters(np.zeros((0, 3)), 0.3).shape == (0,)
+    # permuting the points permutes the answer
+    pts = _toy_with_tail(np.random.default_rng(1))
+    perm = np.random.default_rng(2).permutation(len(pts))
+    np.testing.assert_array_equal(dominant_clusters(pts[perm], 0.3), dominant_clusters(pts, 0.3)[perm])
+
+
+def test_mask_set_cluster_cell_filters_each_mask_before_voxelizing():
+    pts = _toy_with_tail(np.random.default_rng(3)).astype(np.float32)
+    mask = np.ones((1, 80), np.int16)
+    mask[0, 70:] = 2  # mask 2: ten tail pixels alone form its only cluster and stay
+    ms = MaskSet()
+    ms.add_frame(0, mask, np.ones_like(mask), pts.reshape(1, 80, 3), cluster_cell=0.3)
+    assert ms.mask_id == [1, 2] and ms.area == [70, 10]
+    np.testing.assert_array_equal(ms.points[0], pts[:60])  # mask 1 loses its 10 tail points
+    np.testing.assert_array_equal(ms.points[1], pts[70:])

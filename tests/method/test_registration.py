@@ -107,9 +107,12 @@ def test_presets_match_configs_readme():
     assert (pd.instance_rays_per_batch, td.instance_rays_per_batch) == (4096, 512)
     assert (paper.pipeline.threshold_units, tiny.pipeline.threshold_units) == ("model", "model")
     assert (paper.pipeline.phase2_pixel_stride, tiny.pipeline.phase2_pixel_stride) == (1, 2)
+    for preset in (paper, tiny):
+        assert (preset.pipeline.mask_cluster_cell, preset.pipeline.mask_cluster_min_share) == (0.3, 0.5)
     text = (Path(__file__).parents[2] / "configs" / "README.md").read_text()
     assert "| phase-2 pixels back-projected | every mask pixel (paper) | one per 2×2 of masks ≥ 1 % of the image, smaller masks whole |" in text
     assert "| phase-1 instance rays per step (one image) | 4,096 | 512 |" in text
+    assert "| 3D points of a mask | its dominant 3D clusters: cells of 0.3, clusters ≥ ½ of the largest (beyond the paper) | same |" in text
     assert "| iterations / phase switch | 30,000 / 20,000 | 1,500 / 1,000" in text
 
 
@@ -123,5 +126,6 @@ def test_disambiguate_overrides_are_pipeline_fields():
 
     pipeline_fields = {f.name for f in dataclasses.fields(Cues3DPipelineConfig)}
     overrides = {f.name for f in dataclasses.fields(Disambiguate)} - {"load_config", "output"}
-    assert {"rejoin_within_groups", "min_views_per_instance", "voxel_size", "skip_disambiguation"} <= overrides
+    assert {"rejoin_within_groups", "min_views_per_instance", "voxel_size", "skip_disambiguation",
+            "mask_cluster_cell", "mask_cluster_min_share"} <= overrides
     assert overrides <= pipeline_fields
