@@ -44,13 +44,23 @@ def _nerfacto_like(config):
     return config
 
 
+@contextlib.contextmanager
+def _cues3d_fast_ops():
+    from cues3d_ns.method.encodings import FastHashEncoding
+    from cues3d_ns.method.model import InfNormContraction
+
+    with mock.patch("nerfstudio.models.nerfacto.SceneContraction", InfNormContraction), \
+            mock.patch("nerfstudio.field_components.mlp.HashEncoding", FastHashEncoding), \
+            mock.patch("nerfstudio.fields.density_fields.HashEncoding", FastHashEncoding):
+        yield
+
+
 def _time_trainer(config, steps: int, warmup: int, phase: int | None = None,
-                  contraction: type | None = None) -> list[float]:
+                  fast_ops: bool = False) -> list[float]:
     # Nerfacto would download AlexNet for LPIPS at construction; the benchmark never evaluates.
     no_lpips = mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None)
-    # contraction: build Nerfacto with cues3d's (same-valued, faster) contraction instead of nerfstudio's
-    with no_lpips, (mock.patch("nerfstudio.models.nerfacto.SceneContraction", contraction) if contraction
-                    else contextlib.nullcontext()):
+    # fast_ops: build Nerfacto with cues3d's (same-valued, faster) contraction and hash encoding, as Cues3DModel does
+    with no_lpips, (_cues3d_fast_ops() if fast_ops else contextlib.nullcontext()):
         trainer = config.setup(local_rank=0, world_size=1)
         trainer.setup()
     if phase is not None:
@@ -85,13 +95,11 @@ def main() -> None:
     def tiny():
         return train_config(scene, tmp / "runs", method="cues3d-tiny", device=args.device)
 
-    from cues3d_ns.method.model import InfNormContraction
-
     rows = []
     t_base, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup)
     rows.append(("nerfacto, cues3d-tiny sampling", t_base))
-    t_fast, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup, contraction=InfNormContraction)
-    rows.append(("  the same, cues3d's contraction", t_fast))
+    t_fast, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup, fast_ops=True)
+    rows.append(("  the same, cues3d's contraction + hash", t_fast))
     t_p1, trainer = _time_trainer(tiny(), args.steps, args.warmup, phase=1)
     rows.append(("cues3d-tiny phase 1 (Hungarian)", t_p1))
     t_p3, _ = _time_trainer(tiny(), args.steps, args.warmup, phase=3)
@@ -101,7 +109,7 @@ def main() -> None:
     print(f"\ndevice={args.device} threads={torch.get_num_threads()} steps={args.steps} (after {args.warmup} warm-up) "
           f"rays/step={tiny().pipeline.datamanager.train_num_rays_per_batch}")
     print(f"{'configuration':40s} {'median ms/step':>15s} {'mean ms/step':>13s} {'vs nerfacto':>12s} "
-          f"{'vs same contraction':>20s}")
+          f"{'vs same fast ops':>20s}")
     for name, t in rows:
         med = statistics.median(t)
         print(f"{name:40s} {med * 1e3:15.1f} {statistics.mean(t) * 1e3:13.1f} {med / base - 1:+11.0%} "

@@ -13,9 +13,10 @@ from typing import Literal, Optional
 import torch
 from torch import Tensor, nn
 
-from nerfstudio.field_components.encodings import HashEncoding
 from nerfstudio.field_components.mlp import MLP
 from nerfstudio.field_components.spatial_distortions import SpatialDistortion
+
+from cues3d_ns.method.encodings import FastHashEncoding
 
 
 class InstanceField(nn.Module):
@@ -43,7 +44,7 @@ class InstanceField(nn.Module):
         # Not persistent: derived from the scene box, and checkpoints written before it existed must still load.
         self.register_buffer("aabb", torch.as_tensor(aabb if aabb is not None else torch.zeros(2, 3)).float(),
                              persistent=False)
-        self.encoding = HashEncoding(
+        self.encoding = FastHashEncoding(
             num_levels=num_levels,
             min_res=min_res,
             max_res=max_res,

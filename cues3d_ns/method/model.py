@@ -29,6 +29,7 @@ from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 
 from cues3d_ns.core.losses import hungarian_instance_loss, instance_cross_entropy
 from cues3d_ns.core.palette import instance_palette
+from cues3d_ns.method.encodings import FastHashEncoding
 from cues3d_ns.method.instance_field import InstanceField
 from cues3d_ns.method.state import PHASE_HUNGARIAN, SemanticState
 from cues3d_ns.method.viewer_controls import InstanceViewerControls
@@ -122,9 +123,12 @@ class Cues3DModel(NerfactoModel):
 
     def populate_modules(self) -> None:
         # Build Nerfacto without its eager, network-fetching LPIPS (ours is built on first use), and with the faster
-        # form of its own contraction for the field and the proposal networks.
+        # forms of its own contraction and hash encoding (same values and gradients) for the field and the proposal
+        # networks.
         with mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None), \
-                mock.patch("nerfstudio.models.nerfacto.SceneContraction", InfNormContraction):
+                mock.patch("nerfstudio.models.nerfacto.SceneContraction", InfNormContraction), \
+                mock.patch("nerfstudio.field_components.mlp.HashEncoding", FastHashEncoding), \
+                mock.patch("nerfstudio.fields.density_fields.HashEncoding", FastHashEncoding):
             super().populate_modules()
         self.lpips = _LazyLPIPS()
 

@@ -1,9 +1,13 @@
-"""The faster L-inf contraction gives nerfstudio's values and gradients, and the model uses it everywhere."""
+"""The faster L-inf contraction and hash encoding give nerfstudio's values and gradients (the model uses them
+everywhere: tests/method/test_phase_batches.py)."""
 
+import pytest
 import torch
 
+from nerfstudio.field_components.encodings import HashEncoding
 from nerfstudio.field_components.spatial_distortions import SceneContraction
 
+from cues3d_ns.method.encodings import FastHashEncoding
 from cues3d_ns.method.model import InfNormContraction
 
 
@@ -18,3 +22,24 @@ def test_inf_norm_contraction_matches_nerfstudio():
     assert torch.allclose(x.grad, y.grad, atol=1e-6)
     z = torch.randn(50, 3) * 3  # other orders go to nerfstudio's code
     assert torch.equal(InfNormContraction(order=None)(z), SceneContraction(order=None)(z))
+
+
+@pytest.mark.parametrize("levels,log2_table,max_res", [(8, 17, 512), (4, 10, 2048), (16, 19, 1024)])
+def test_fast_hash_encoding_is_bit_identical_to_nerfstudio(levels, log2_table, max_res):
+    """Same outputs, same gradients for the table and for the positions (the camera optimizer's path)."""
+    torch.manual_seed(0)
+    kwargs = dict(num_levels=levels, min_res=16, max_res=max_res, log2_hashmap_size=log2_table, features_per_level=2,
+                  implementation="torch")
+    theirs = HashEncoding(**kwargs)
+    ours = FastHashEncoding(**kwargs)
+    ours.load_state_dict(theirs.state_dict())  # same parameters and buffers: checkpoints are interchangeable
+    x = torch.rand(3000, 3)
+    x[:10] = torch.tensor([0.0, 1.0, 0.5])  # cell faces: ceil == floor
+    xa, xb = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    out_a, out_b = ours(xa), theirs(xb)
+    assert torch.equal(out_a, out_b)
+    w = torch.randn_like(out_a)
+    (out_a * w).sum().backward()
+    (out_b * w).sum().backward()
+    assert torch.equal(ours.hash_table.grad, theirs.hash_table.grad)
+    assert torch.equal(xa.grad, xb.grad)

@@ -131,6 +131,16 @@ def test_field_proposals_and_instance_field_use_the_fast_contraction(pipeline):
     assert all(type(f.spatial_distortion) is InfNormContraction for f in fields)
 
 
+def test_every_hash_grid_uses_the_fast_encoding(pipeline):
+    from nerfstudio.field_components.encodings import HashEncoding
+
+    from cues3d_ns.method.encodings import FastHashEncoding
+
+    grids = [m for m in pipeline.model.modules() if isinstance(m, HashEncoding)]
+    # Nerfacto's field, its two proposal networks and the instance field (tinycudann builds none of these)
+    assert len(grids) == 4 and all(type(g) is FastHashEncoding for g in grids)
+
+
 def test_a_pixel_subset_render_equals_the_full_render_on_those_pixels(pipeline):
     cameras = pipeline.datamanager.train_dataset.cameras
     camera = pipeline.model.refined_train_camera(cameras, 3)

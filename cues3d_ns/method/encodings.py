@@ -1,0 +1,59 @@
+"""nerfstudio's multi-resolution hash encoding with a faster pure-torch forward (CPU runs without tinycudann).
+
+Every field of a cues3d model (Nerfacto's, its proposal networks', the instance field) encodes positions with
+nerfstudio's ``HashEncoding``. With tinycudann that is one fused kernel; without it (CPU, the tests, the demo)
+``HashEncoding.pytorch_fwd`` runs, and it is most of a step and of a render on CPU. It hashes each of the 8 cell
+corners separately, multiplying the corner's int32 coordinates by the three primes (an int64 product) and reducing
+with ``%`` (int64 division). ``FastHashEncoding`` multiplies the ceil and floor coordinates once each and combines
+the corners from those products, and reduces with ``& (T - 1)``, equal to ``% T`` for the power-of-two table sizes
+nerfstudio uses (two's complement: ``x & (2^k - 1) == x mod 2^k`` also for negative ``x``). The 8 gathers and the
+trilinear interpolation are nerfstudio's, in the same order, so outputs *and* gradients are bit-identical
+(tests/method/test_contraction.py); parameters and buffers are the same, so checkpoints are unchanged.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from nerfstudio.field_components.encodings import HashEncoding
+
+# Instant-NGP's spatial hash primes, as nerfstudio's HashEncoding.hash_fn.
+_PRIMES = (1, 2654435761, 805459861)
+
+
+class FastHashEncoding(HashEncoding):
+    """``HashEncoding`` whose pure-torch forward computes the same values with fewer int64 operations."""
+
+    def pytorch_fwd(self, in_tensor: Tensor) -> Tensor:
+        size = int(self.hash_table_size)
+        if size & (size - 1):  # not a power of two: only nerfstudio's modulo is right
+            return super().pytorch_fwd(in_tensor)
+        assert in_tensor.shape[-1] == 3
+        in_tensor = in_tensor[..., None, :]  # [..., 1, 3]
+        scaled = in_tensor * self.scalings.view(-1, 1).to(in_tensor.device)  # [..., L, 3]
+        scaled_c = torch.ceil(scaled).type(torch.int32)
+        scaled_f = torch.floor(scaled).type(torch.int32)
+        offset = scaled - scaled_f
+        primes = torch.tensor(_PRIMES, device=in_tensor.device)
+        cx, cy, cz = (scaled_c * primes).unbind(-1)  # the int64 products hash_fn forms, once per coordinate
+        fx, fy, fz = (scaled_f * primes).unbind(-1)
+        mask = size - 1
+        hash_offset = self.hash_offset.to(in_tensor.device)
+        table = self.hash_table
+
+        def corner(x: Tensor, y: Tensor, z: Tensor) -> Tensor:
+            return table[((x ^ y ^ z) & mask) + hash_offset]
+
+        # Corners and interpolation exactly as HashEncoding.pytorch_fwd (same order: same rounding, same gradients).
+        f_0, f_1, f_2, f_3 = corner(cx, cy, cz), corner(cx, fy, cz), corner(fx, fy, cz), corner(fx, cy, cz)
+        f_4, f_5, f_6, f_7 = corner(cx, cy, fz), corner(cx, fy, fz), corner(fx, fy, fz), corner(fx, cy, fz)
+        ox, oy, oz = offset[..., 0:1], offset[..., 1:2], offset[..., 2:3]
+        f_03 = f_0 * ox + f_3 * (1 - ox)
+        f_12 = f_1 * ox + f_2 * (1 - ox)
+        f_56 = f_5 * ox + f_6 * (1 - ox)
+        f_47 = f_4 * ox + f_7 * (1 - ox)
+        f0312 = f_03 * oy + f_12 * (1 - oy)
+        f4756 = f_47 * oy + f_56 * (1 - oy)
+        encoded_value = f0312 * oz + f4756 * (1 - oz)  # [..., num_levels, features_per_level]
+        return torch.flatten(encoded_value, start_dim=-2, end_dim=-1)
