@@ -22,15 +22,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-PAPER = dict(rejoin_within_groups=False, min_views_per_instance=1)
+PAPER = dict(rejoin_within_groups=False, min_views_per_instance=1, mask_cluster_cell=0.0)
+DEFAULT = dict(rejoin_within_groups=True, min_views_per_instance=2, mask_cluster_cell=0.3)
 VARIANTS = [
     ("paper: pairwise tree only", dict(PAPER)),
     ("tree + min-views 2", dict(PAPER, min_views_per_instance=2)),
     ("tree + rejoin", dict(PAPER, rejoin_within_groups=True)),
-    ("tree + rejoin + min-views 2 (default)", dict(rejoin_within_groups=True, min_views_per_instance=2)),
-    ("tree + rejoin + min-views 3", dict(rejoin_within_groups=True, min_views_per_instance=3)),
-    ("default + depth gap <= tau_d", dict(rejoin_within_groups=True, min_views_per_instance=2, max_depth_gap=0.075)),
-    ("default + depth gap <= 2 tau_d", dict(rejoin_within_groups=True, min_views_per_instance=2, max_depth_gap=0.15)),
+    ("tree + rejoin + min-views 2", dict(PAPER, rejoin_within_groups=True, min_views_per_instance=2)),
+    ("+ dominant 3D clusters (default)", dict(DEFAULT)),
+    ("default, min-views 3", dict(DEFAULT, min_views_per_instance=3)),
+    ("default + depth gap <= tau_d", dict(DEFAULT, max_depth_gap=0.075)),
+    ("default + depth gap <= 2 tau_d", dict(DEFAULT, max_depth_gap=0.15)),
 ]
 BASE = dict(min_accumulation=0.5, max_depth_gap=0.0, mask_erosion=0, phase2_downscale=1, skip_disambiguation=False)
 
