@@ -44,23 +44,14 @@ def _nerfacto_like(config):
     return config
 
 
-@contextlib.contextmanager
-def _cues3d_fast_ops():
-    from cues3d_ns.method.encodings import FastHashEncoding
-    from cues3d_ns.method.model import InfNormContraction
-
-    with mock.patch("nerfstudio.models.nerfacto.SceneContraction", InfNormContraction), \
-            mock.patch("nerfstudio.field_components.mlp.HashEncoding", FastHashEncoding), \
-            mock.patch("nerfstudio.fields.density_fields.HashEncoding", FastHashEncoding):
-        yield
-
-
 def _time_trainer(config, steps: int, warmup: int, phase: int | None = None,
                   fast_ops: bool = False) -> list[float]:
     # Nerfacto would download AlexNet for LPIPS at construction; the benchmark never evaluates.
     no_lpips = mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None)
     # fast_ops: build Nerfacto with cues3d's (same-valued, faster) contraction and hash encoding, as Cues3DModel does
-    with no_lpips, (_cues3d_fast_ops() if fast_ops else contextlib.nullcontext()):
+    from cues3d_ns.method.model import nerfacto_fast_ops
+
+    with no_lpips, (nerfacto_fast_ops() if fast_ops else contextlib.nullcontext()):
         trainer = config.setup(local_rank=0, world_size=1)
         trainer.setup()
     if phase is not None:

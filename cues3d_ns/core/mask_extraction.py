@@ -261,8 +261,9 @@ def dominant_clusters(points: np.ndarray, cell: float, min_share: float = 0.5) -
     The points are binned into a grid of edge ``cell``; occupied cells that touch (26-neighbourhood) form one cluster.
     A cluster is kept when it holds at least ``min_share`` x the points of the mask's largest cluster. Why: around a
     small object the rendered depth of a mask's border pixels is often the wall or floor behind it, a metre or more
-    away. Those pixels are few, but spread over many 5 cm voxels, and the tree's half-overlap rule counts voxels: on the
-    tabletop room a toy's views ended up in 6 instances because such tails outnumbered the toy's own 2-3 voxels. The
+    away. Those points are fewer than the object's, but spread over many voxels, and the tree's half-overlap rule counts
+    voxels: on the tabletop room a toy's views ended up in 6 instances because such tails outnumbered the toy's own 1-3
+    voxels (0.05 scene units). The
     background tail is a separate cluster with fewer points than the object and is dropped; an object's own surface,
     sampled densely, stays one cluster (a cell a few voxels wide bridges the gaps of sparsely sampled far surfaces).
 

@@ -11,6 +11,7 @@ the raw ``instance_logits``.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +49,16 @@ class InfNormContraction(SceneContraction):
             return super().forward(positions)
         mag = positions.abs().amax(dim=-1, keepdim=True)
         return torch.where(mag < 1, positions, (2 - (1 / mag)) * (positions / mag))
+
+
+@contextlib.contextmanager
+def nerfacto_fast_ops():
+    """While active, Nerfacto's field and proposal networks are built with ``InfNormContraction`` and
+    ``FastHashEncoding``: nerfstudio's own ops with the same values and gradients, faster without tinycudann."""
+    with mock.patch("nerfstudio.models.nerfacto.SceneContraction", InfNormContraction), \
+            mock.patch("nerfstudio.field_components.mlp.HashEncoding", FastHashEncoding), \
+            mock.patch("nerfstudio.fields.density_fields.HashEncoding", FastHashEncoding):
+        yield
 
 
 class _LazyLPIPS:
@@ -123,12 +134,9 @@ class Cues3DModel(NerfactoModel):
 
     def populate_modules(self) -> None:
         # Build Nerfacto without its eager, network-fetching LPIPS (ours is built on first use), and with the faster
-        # forms of its own contraction and hash encoding (same values and gradients) for the field and the proposal
-        # networks.
+        # forms of its own contraction and hash encoding for the field and the proposal networks.
         with mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None), \
-                mock.patch("nerfstudio.models.nerfacto.SceneContraction", InfNormContraction), \
-                mock.patch("nerfstudio.field_components.mlp.HashEncoding", FastHashEncoding), \
-                mock.patch("nerfstudio.fields.density_fields.HashEncoding", FastHashEncoding):
+                nerfacto_fast_ops():
             super().populate_modules()
         self.lpips = _LazyLPIPS()
 
