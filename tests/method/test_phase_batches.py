@@ -173,6 +173,38 @@ def test_threshold_units(pipeline):
         config.threshold_units, config.metres_per_unit = "model", 1.0
 
 
+def test_phase2_filters_every_mask_by_its_dominant_clusters_in_threshold_units(pipeline):
+    """extract_masks hands each mask's points to dominant_clusters with the configured cell (times the threshold
+    scale) and share, and --pipeline.mask-cluster-cell 0 turns it off."""
+    from unittest import mock
+
+    from cues3d_ns.core import mask_extraction
+
+    calls = []
+    real = mask_extraction.dominant_clusters
+
+    def recorder(points, cell, min_share=0.5):
+        calls.append((len(points), cell, min_share))
+        return real(points, cell, min_share)
+
+    config = pipeline.config
+    maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
+    try:
+        config.threshold_units, config.metres_per_unit = "metres", 0.5
+        with mock.patch.object(mask_extraction, "dominant_clusters", recorder):
+            masks, _ = pipeline.extract_masks(maps)
+            assert len(calls) == len(masks) > 0
+            cell = 0.3 * pipeline.threshold_scale()
+            assert cell != pytest.approx(0.3)  # the metres scale is applied, not the raw value
+            assert all(c == pytest.approx(cell) and share == 0.5 for _, c, share in calls)
+            calls.clear()
+            config.mask_cluster_cell = 0.0
+            pipeline.extract_masks(maps)
+            assert calls == []
+    finally:
+        config.threshold_units, config.metres_per_unit, config.mask_cluster_cell = "model", 1.0, 0.3
+
+
 # ---------------------------------------------------------------------- which pixels become 3D points
 def test_drop_small_pieces_keeps_the_body_and_drops_specks():
     m = np.zeros((10, 12), np.int16)
