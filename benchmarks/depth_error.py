@@ -1,11 +1,13 @@
 """Rendered depth of a trained run against the scene's GT depth maps, per training view (prints a table).
 
-    python benchmarks/depth_error.py --load-config RUN/config.yml [--views 0 25 50]
+    python benchmarks/depth_error.py --load-config RUN/config.yml [--views 0 25 50 | --every 5] [--per-class]
 
 Phase 2 back-projects masks with the rendered depth, so its error bounds what the 3D grouping can do. Needs
 ``<scene>/gt/depth/<image stem>.png`` (z-depth in millimetres, as ``cues3d synth`` writes). Depths are compared
 as camera z in metres: nerfstudio renders distance along the unit ray, divided here by the ray's length per unit
 z, and the model's units are converted with the dataparser scale (``Cues3DPipeline.scene_scale``).
+The last row pools every valid pixel of the listed views: three views move by 10-20 points between two runs of
+the same settings, so compare settings on the pooled row of ``--every 5`` (16 of the demo's 80 training views).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ def main() -> None:
     parser.add_argument("--load-config", type=Path, required=True, help="the run's config.yml")
     parser.add_argument("--scene", type=Path, default=None, help="scene folder (default: the run's --data)")
     parser.add_argument("--views", type=int, nargs="+", default=[0, 25, 50], help="training-view indices")
+    parser.add_argument("--every", type=int, default=0, help="use every N-th training view instead of --views")
     parser.add_argument("--per-class", action="store_true",
                         help="also one line per GT class of each view (needs <scene>/gt/semantic and gt/classes.json)")
     args = parser.parse_args()
@@ -42,7 +45,9 @@ def main() -> None:
     print(f"{'view':>12} | GT median z (m) | rendered median z (m) | median |error| (m) | <5 cm | <10 cm | "
           f"90th pct |error| (m) | accumulation")
     print("-" * 131)
-    for i in args.views:
+    views = range(0, len(names), args.every) if args.every > 0 else args.views
+    pooled_err, pooled_acc, pooled_class = [], [], {}
+    for i in views:
         stem = Path(names[i]).stem
         gt_path = scene / "gt" / "depth" / f"{stem}.png"
         gt = cv2.imread(str(gt_path), cv2.IMREAD_UNCHANGED)
@@ -61,15 +66,27 @@ def main() -> None:
         signed = (z - gt)[valid]
         err = np.abs(signed)
         acc = float(out["accumulation"].mean())
+        pooled_err.append(err)
+        pooled_acc.append(out["accumulation"].reshape(-1).cpu().numpy())
         print(f"{stem:>12} | {np.median(gt[valid]):15.2f} | {np.median(z[valid]):21.2f} | {np.median(err):18.2f} | "
               f"{(err < 0.05).mean():5.0%} | {(err < 0.10).mean():6.0%} | {np.quantile(err, 0.9):20.2f} | {acc:12.2f}")
         if args.per_class:
             sem = cv2.imread(str(scene / "gt" / "semantic" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)[valid]
             for c in np.unique(sem):
                 here = sem == c
+                pooled_class.setdefault(int(c), []).append(err[here])
                 print(f"{'':>4}{class_names.get(int(c), c):>8} | {here.mean():5.0%} of the pixels | median "
                       f"|error| {np.median(err[here]):6.2f} m | <10 cm {(err[here] < 0.10).mean():4.0%} | signed median "
                       f"{np.median(signed[here]):+6.2f} m")
+
+    err = np.concatenate(pooled_err)
+    print("-" * 131)
+    print(f"{'all pixels':>12} | {'':15} | {'':21} | {np.median(err):18.2f} | {(err < 0.05).mean():5.0%} | "
+          f"{(err < 0.10).mean():6.0%} | {np.quantile(err, 0.9):20.2f} | {np.concatenate(pooled_acc).mean():12.2f}")
+    for c, parts in sorted(pooled_class.items()):
+        e = np.concatenate(parts)
+        print(f"{'':>4}{class_names.get(c, c):>8} | {len(e) / len(err):5.0%} of the pixels | median "
+              f"|error| {np.median(e):6.2f} m | <10 cm {(e < 0.10).mean():4.0%} | {len(parts)} views")
 
 
 if __name__ == "__main__":

@@ -245,12 +245,17 @@ def test_disambiguate_cli_on_a_copied_run_reads_the_copy(trained, tmp_path):
 
 
 def test_depth_error_benchmark_prints_its_table(trained):
-    """The README's `python benchmarks/depth_error.py --load-config RUN/config.yml` on the tiny run."""
+    """The README's `python benchmarks/depth_error.py --load-config RUN/config.yml --every 5 --per-class` on the
+    tiny run: one row per 5th training view and a pooled row whose fraction lies between the views' fractions."""
     run_dir, _ = trained
     script = Path(__file__).parents[2] / "benchmarks" / "depth_error.py"
-    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--views", "0", "3", "--per-class"])
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--every", "5", "--per-class"])
     rows = [line for line in proc.stdout.splitlines() if re.match(r"\s*frame_\d+ \|", line)]
-    assert len(rows) == 2
+    assert len(rows) == 2  # views 0 and 5 of the 10 training frames
+    pooled = [line for line in proc.stdout.splitlines() if line.strip().startswith("all pixels |")]
+    assert len(pooled) == 1
+    within = [float(r.split("|")[5].strip(" %")) for r in rows]
+    assert min(within) - 1 <= float(pooled[0].split("|")[5].strip(" %")) <= max(within) + 1  # a pixel-weighted mean
     gt_median = float(rows[0].split("|")[1])
     assert 0.5 < gt_median < 10.0  # metres: the generated room, not model units
     assert all(0.0 <= float(r.split("|")[-1]) <= 1.0 for r in rows)  # accumulation
