@@ -6,8 +6,9 @@ Phase 2 back-projects masks with the rendered depth, so its error bounds what th
 ``<scene>/gt/depth/<image stem>.png`` (z-depth in millimetres, as ``cues3d synth`` writes). Depths are compared
 as camera z in metres: nerfstudio renders distance along the unit ray, divided here by the ray's length per unit
 z, and the model's units are converted with the dataparser scale (``Cues3DPipeline.scene_scale``).
-The last row pools every valid pixel of the listed views: three views move by 10-20 points between two runs of
-the same settings, so compare settings on the pooled row of ``--every 5`` (16 of the demo's 80 training views).
+The last row pools every valid pixel of the listed views. Compare settings on the pooled row of ``--every 5`` (16
+of the demo's 80 training views) and over several ``--machine.seed``: on the tabletop room two seeds of the same
+settings differ by 14-40 points on views 0 / 25 / 50 and by 26 points pooled (README, "Geometry").
 """
 
 from __future__ import annotations

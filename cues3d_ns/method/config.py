@@ -19,7 +19,11 @@ from cues3d_ns.method.trainer import Cues3DTrainerConfig
 
 
 def _optimizers(max_steps: int, camera_steps: int) -> dict:
-    """Nerfacto's optimizers + one for the instance field (same Adam settings as Nerfacto's fields)."""
+    """Nerfacto's optimizers + one for the instance field (same Adam settings as Nerfacto's fields).
+
+    The paper names Nerfacto; the authors' released config instead uses LERF's (fields RAdam 1e-2 -> 1e-3 over 30k,
+    proposal nets Adam 1e-2 without decay, camera optimizer Adam 6e-4 with weight decay 1e-2, instance field RAdam
+    1e-2 -> 1e-3 over 4k). Kept Nerfacto's: the difference has not been measured on a GPU run of the paper preset."""
     fields = lambda: {  # noqa: E731 - a fresh config object per group
         "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
         "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=max_steps),
@@ -37,7 +41,8 @@ def _optimizers(max_steps: int, camera_steps: int) -> dict:
 
 def cues3d_config() -> Cues3DTrainerConfig:
     """The paper's settings (Sec. 4.1): Nerfacto defaults, 30k iterations, phase switch at 20k, U = 200,
-    instance MLP of 4 hidden layers x 256 on its own hash grid, voxel 0.05 m, tau_d 0.075 m, tau_n 50."""
+    instance MLP of 4 hidden layers x 256 on its own hash grid, voxel 0.05 / tau_d 0.075 in nerfstudio's scene units
+    (Sec. 3.3.1), tau_n 50."""
     return Cues3DTrainerConfig(
         method_name="cues3d",
         steps_per_eval_batch=500,
