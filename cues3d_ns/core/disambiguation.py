@@ -669,9 +669,9 @@ def disambiguate(
             arrays are allowed; non-finite points are ignored.
         group_ids: ``(L,)`` ints, the rendered instance ID ``u`` of each mask.  Masks with the same
             value are disambiguated together; different values never share an output ID.
-        voxel_size: voxel edge used to down-sample every cloud (paper: 0.05 m).
+        voxel_size: voxel edge used to down-sample every cloud (paper: 0.05 in nerfstudio's scene units).
         match_distance: ``tau_d``; a point pair matches when its distance is strictly below it
-            (paper: 0.075 m).  Same unit as ``points``.
+            (paper: 0.075 in scene units).  Same unit as ``points``.
         min_matches: ``tau_n``; labels also join when strictly more points than this match
             (paper: 50).  Counted in voxel representatives.
         multi_match: ``"best"`` (paper; default) joins a B label to its single best qualifying A
