@@ -21,6 +21,17 @@ import numpy as np
 import torch
 
 
+def _error_columns(err: np.ndarray) -> str:
+    """The table's error columns (median, < 5 cm, < 10 cm, 90th percentile) of absolute errors in metres."""
+    return (f"{np.median(err):18.2f} | {(err < 0.05).mean():5.0%} | {(err < 0.10).mean():6.0%} | "
+            f"{np.quantile(err, 0.9):20.2f}")
+
+
+def _class_line(name, share: float, err: np.ndarray, tail: str) -> str:
+    return (f"{'':>4}{name:>8} | {share:5.0%} of the pixels | median |error| {np.median(err):6.2f} m | "
+            f"<10 cm {(err < 0.10).mean():4.0%} | {tail}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--load-config", type=Path, required=True, help="the run's config.yml")
@@ -69,25 +80,22 @@ def main() -> None:
         acc = float(out["accumulation"].mean())
         pooled_err.append(err)
         pooled_acc.append(out["accumulation"].reshape(-1).cpu().numpy())
-        print(f"{stem:>12} | {np.median(gt[valid]):15.2f} | {np.median(z[valid]):21.2f} | {np.median(err):18.2f} | "
-              f"{(err < 0.05).mean():5.0%} | {(err < 0.10).mean():6.0%} | {np.quantile(err, 0.9):20.2f} | {acc:12.2f}")
+        print(f"{stem:>12} | {np.median(gt[valid]):15.2f} | {np.median(z[valid]):21.2f} | {_error_columns(err)} | "
+              f"{acc:12.2f}")
         if args.per_class:
             sem = cv2.imread(str(scene / "gt" / "semantic" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)[valid]
             for c in np.unique(sem):
                 here = sem == c
                 pooled_class.setdefault(int(c), []).append(err[here])
-                print(f"{'':>4}{class_names.get(int(c), c):>8} | {here.mean():5.0%} of the pixels | median "
-                      f"|error| {np.median(err[here]):6.2f} m | <10 cm {(err[here] < 0.10).mean():4.0%} | signed median "
-                      f"{np.median(signed[here]):+6.2f} m")
+                print(_class_line(class_names.get(int(c), c), here.mean(), err[here],
+                                  f"signed median {np.median(signed[here]):+6.2f} m"))
 
     err = np.concatenate(pooled_err)
     print("-" * 131)
-    print(f"{'all pixels':>12} | {'':15} | {'':21} | {np.median(err):18.2f} | {(err < 0.05).mean():5.0%} | "
-          f"{(err < 0.10).mean():6.0%} | {np.quantile(err, 0.9):20.2f} | {np.concatenate(pooled_acc).mean():12.2f}")
+    print(f"{'all pixels':>12} | {'':15} | {'':21} | {_error_columns(err)} | {np.concatenate(pooled_acc).mean():12.2f}")
     for c, parts in sorted(pooled_class.items()):
         e = np.concatenate(parts)
-        print(f"{'':>4}{class_names.get(c, c):>8} | {len(e) / len(err):5.0%} of the pixels | median "
-              f"|error| {np.median(e):6.2f} m | <10 cm {(e < 0.10).mean():4.0%} | {len(parts)} views")
+        print(_class_line(class_names.get(c, c), len(e) / len(err), e, f"{len(parts)} views"))
 
 
 if __name__ == "__main__":
