@@ -256,6 +256,8 @@ def test_depth_error_benchmark_prints_its_table(trained):
     assert len(pooled) == 1
     within = [float(r.split("|")[5].strip(" %")) for r in rows]
     assert min(within) - 1 <= float(pooled[0].split("|")[5].strip(" %")) <= max(within) + 1  # a pixel-weighted mean
+    after_pooled = proc.stdout.split(pooled[0], 1)[1]
+    assert re.search(r"^\s+wall \|.*\| [12] views$", after_pooled, re.M)  # pooled per-class lines, with their views
     gt_median = float(rows[0].split("|")[1])
     assert 0.5 < gt_median < 10.0  # metres: the generated room, not model units
     assert all(0.0 <= float(r.split("|")[-1]) <= 1.0 for r in rows)  # accumulation

@@ -161,6 +161,7 @@ def test_threshold_units(pipeline):
     """'model': thresholds are nerfstudio scene units (the paper); 'metres': scaled by the dataparser's scale."""
     scale = float(pipeline.datamanager.train_dataparser_outputs.dataparser_scale)
     config = pipeline.config
+    saved = config.threshold_units, config.metres_per_unit
     try:
         config.threshold_units = "model"
         assert pipeline.threshold_scale() == 1.0
@@ -170,7 +171,7 @@ def test_threshold_units(pipeline):
         config.metres_per_unit = 0.5  # poses in half-metres: 1 m is 2 pose units
         assert pipeline.threshold_scale() == pytest.approx(2 * scale)
     finally:
-        config.threshold_units, config.metres_per_unit = "model", 1.0
+        config.threshold_units, config.metres_per_unit = saved
 
 
 def test_phase2_filters_every_mask_by_its_dominant_clusters_in_threshold_units(pipeline):
@@ -188,21 +189,22 @@ def test_phase2_filters_every_mask_by_its_dominant_clusters_in_threshold_units(p
         return real(points, cell, min_share)
 
     config = pipeline.config
+    saved = config.threshold_units, config.metres_per_unit, config.mask_cluster_cell
     maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
     try:
         config.threshold_units, config.metres_per_unit = "metres", 0.5
         with mock.patch.object(mask_extraction, "dominant_clusters", recorder):
             masks, _ = pipeline.extract_masks(maps)
             assert len(calls) == len(masks) > 0
-            cell = 0.3 * pipeline.threshold_scale()
-            assert cell != pytest.approx(0.3)  # the metres scale is applied, not the raw value
-            assert all(c == pytest.approx(cell) and share == 0.5 for _, c, share in calls)
+            cell = config.mask_cluster_cell * pipeline.threshold_scale()
+            assert cell != pytest.approx(config.mask_cluster_cell)  # the metres scale is applied, not the raw value
+            assert all(c == pytest.approx(cell) and share == config.mask_cluster_min_share for _, c, share in calls)
             calls.clear()
             config.mask_cluster_cell = 0.0
             pipeline.extract_masks(maps)
             assert calls == []
     finally:
-        config.threshold_units, config.metres_per_unit, config.mask_cluster_cell = "model", 1.0, 0.3
+        config.threshold_units, config.metres_per_unit, config.mask_cluster_cell = saved
 
 
 # ---------------------------------------------------------------------- which pixels become 3D points
