@@ -185,6 +185,8 @@ class Disambiguate:
     """Override the mask size (fraction of the image) under which phase 2 renders every pixel of a mask."""
     rejoin_within_groups: Optional[bool] = None
     """Override the all-pairs pass over each group's instances after the tree."""
+    rejoin_min_matches: Optional[float] = None
+    """Override the matched-point count that also joins two instances in that pass (inf = only the half-overlap rule)."""
     min_views_per_instance: Optional[int] = None
     """Override the views an instance needs to stand alone (1 = off)."""
 

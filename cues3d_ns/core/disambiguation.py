@@ -760,7 +760,7 @@ def rejoin_within_groups(
     ids: Union[Sequence[int], np.ndarray],
     voxel_size: float = 0.05,
     match_distance: float = 0.075,
-    min_matches: float = 50,
+    min_matches: float = float("inf"),
     *,
     max_sweeps: int = 100,
 ) -> np.ndarray:
@@ -773,7 +773,12 @@ def rejoin_within_groups(
     one group* (groups still never interact: the instance field said they differ, and touching surfaces of
     different groups -- a cup on a table, a wall on the floor -- would pass the half-overlap rule): the smaller
     instance's points look up their nearest neighbour in the larger one, and with ``o`` matches below
-    ``match_distance`` they join when ``2 o > |smaller|`` or ``o > min_matches`` (sizes in voxels).  Per sweep each
+    ``match_distance`` they join when ``2 o > |smaller|`` or ``o > min_matches`` (sizes in voxels; by default only
+    the first rule: ``min_matches`` is infinite).  Why not the tree's ``tau_n`` here: the tree compares single masks,
+    where ``tau_n`` (50) rescues two views of a large object that overlap by less than half; an instance is the union
+    of many masks, and the contact strip between two large touching instances of one group grows with their size --
+    on the tabletop room's second capture a bed and 24 of the floor's masks became one instance by it (the
+    half-overlap rule is scale-free).  Per sweep each
     instance joins at most its best qualifying partner (largest ``o``; ties: smaller ID), as ``multi_match="best"``
     does in the tree, so one under-segmented mask covering two look-alikes cannot chain them in one step; sweeps
     repeat on the joined clouds until none joins.  Decisions of a sweep use the clouds at its start, so the result
@@ -783,7 +788,8 @@ def rejoin_within_groups(
         points: per mask ``(Q, 3)`` points (as given to :func:`disambiguate`).
         group_ids: per mask rendered ID.
         ids: per mask instance ID from :func:`disambiguate`.
-        voxel_size, match_distance, min_matches: as in :func:`disambiguate` (same units).
+        voxel_size, match_distance: as in :func:`disambiguate` (same units).
+        min_matches: instances also join when more than this many points match (``inf``: never by count alone).
         max_sweeps: safety bound (each sweep that changes anything removes at least one instance).
 
     Returns:

@@ -83,6 +83,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """tau_n: matched-point count that joins two masks regardless of relative overlap (paper: 50)."""
     rejoin_within_groups: bool = True
     """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the same rule until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
+    rejoin_min_matches: float = float("inf")
+    """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
     min_views_per_instance: int = 2
     """An instance seen in fewer distinct training views (masks without a usable 3D point: none) joins its rendered group's best-supported instance, as the rendered ID says (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
     metres_per_unit: float = 1.0
@@ -280,7 +282,8 @@ class Cues3DPipeline(VanillaPipeline):
                           min_matches=self.config.min_matches)
         ids = disambiguate(masks.points, groups, **thresholds)
         if self.config.rejoin_within_groups:
-            ids = rejoin_within_groups(masks.points, groups, ids, **thresholds)
+            ids = rejoin_within_groups(masks.points, groups, ids, **dict(thresholds,
+                                       min_matches=self.config.rejoin_min_matches))
         return absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
                                   min_views=self.config.min_views_per_instance)
 

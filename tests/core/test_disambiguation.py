@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from cues3d_ns.core.disambiguation import (
     DisambiguationStats,
@@ -395,6 +396,42 @@ def test_rejoin_best_partner_only_per_sweep():
     np.testing.assert_array_equal(full, [1, 1, 1])  # right overlaps left+bridge by ~190 > 100 points
     strict = rejoin_within_groups(points, groups, np.array([1, 2, 3]), V, TAU_D, 10_000)
     np.testing.assert_array_equal(strict, [1, 2, 3])  # under half of the bridge near either side: nothing joins
+
+
+def box_on_floor(rng):
+    """A 0.8 x 0.8 x 0.6 box standing on a 2 x 2 floor (z = 0) that is not seen under the box: two large touching
+    surfaces, as a bed on the floor."""
+    n = 40000
+    xy = rng.uniform(0, 2, (n, 2))
+    xy = xy[~((np.abs(xy - 1.0) < 0.4).all(axis=1))]
+    floor = np.c_[xy, 0.004 * rng.normal(size=len(xy))]
+    sides = []
+    for axis, at in ((0, 0.6), (0, 1.4), (1, 0.6), (1, 1.4)):
+        q = np.c_[rng.uniform(0.6, 1.4, 4000), rng.uniform(0.6, 1.4, 4000), rng.uniform(0, 0.6, 4000)]
+        q[:, axis] = at + 0.004 * rng.normal(size=4000)
+        sides.append(q)
+    top = np.c_[rng.uniform(0.6, 1.4, 5000), rng.uniform(0.6, 1.4, 5000), 0.6 + 0.004 * rng.normal(size=5000)]
+    return floor, np.vstack(sides + [top])
+
+
+def test_rejoin_keeps_large_touching_instances_apart_by_default():
+    """One rendered group holds a box and the floor it stands on (phase 1 gave both one slot), each one instance
+    after the tree. Their contact strip passes the tree's tau_n = 50 (more than 50 voxels match) but is far under
+    half of the box: the rejoin pass, by default on the half-overlap rule only, keeps them apart; with the tree's
+    tau_n it joins them (what happened to a bed and the floor on the tabletop room's second capture)."""
+    floor, box = box_on_floor(np.random.default_rng(3))
+    points, groups, ids = [floor, box], np.zeros(2, dtype=np.int64), np.array([1, 2])
+    cloud_f, cloud_b = voxel_downsample(floor, V), voxel_downsample(box, V)
+    dist, _ = cKDTree(cloud_f).query(cloud_b, k=1)
+    touching = int(np.count_nonzero(dist < TAU_D))
+    assert TAU_N < touching < len(cloud_b) / 4  # the case in point: passes tau_n, nowhere near half
+    np.testing.assert_array_equal(rejoin_within_groups(points, groups, ids, V, TAU_D), [1, 2])
+    np.testing.assert_array_equal(rejoin_within_groups(points, groups, ids, V, TAU_D, TAU_N), [1, 1])
+    # Two views of one large wall that overlap by more than half of the smaller still join without tau_n.
+    rng = np.random.default_rng(4)
+    wall = [wall_view(rng, 0.0, 1.0, density=600), wall_view(rng, 0.4, 1.6, density=600)]
+    np.testing.assert_array_equal(rejoin_within_groups(wall, np.zeros(2, np.int64), np.array([1, 2]), V, TAU_D),
+                                  [1, 1])
 
 
 def test_absorb_unsupported_single_view_instances():

@@ -129,3 +129,38 @@ def test_disambiguate_overrides_are_pipeline_fields():
     assert {"rejoin_within_groups", "min_views_per_instance", "voxel_size", "skip_disambiguation",
             "mask_cluster_cell", "mask_cluster_min_share"} <= overrides
     assert overrides <= pipeline_fields
+
+
+def test_rejoin_pass_gets_its_own_tau_n(monkeypatch):
+    """Phase 2 gives the tree the paper's tau_n and the rejoin pass --pipeline.rejoin-min-matches (default inf: the
+    half-overlap rule only), in the same units."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from cues3d_ns.core.mask_extraction import MaskSet
+    from cues3d_ns.method import pipeline as pl
+
+    calls = {}
+
+    def spy(name, fn):
+        def wrapped(*args, **kwargs):
+            calls[name] = kwargs
+            return fn(*args, **kwargs)
+
+        monkeypatch.setattr(pl, name, wrapped)
+
+    spy("disambiguate", pl.disambiguate)
+    spy("rejoin_within_groups", pl.rejoin_within_groups)
+    config = pl.Cues3DPipelineConfig()
+    assert config.min_matches == 50 and config.rejoin_min_matches == float("inf")
+    masks = MaskSet(points=[np.zeros((3, 3), np.float32), np.ones((3, 3), np.float32)], group_ids=[1, 1],
+                    frame=[0, 1], mask_id=[1, 1], area=[3, 3])
+    fake = SimpleNamespace(config=config, threshold_scale=lambda: 0.5)
+    pl.Cues3DPipeline.disambiguate_masks(fake, masks)
+    assert calls["disambiguate"]["min_matches"] == 50
+    assert calls["rejoin_within_groups"]["min_matches"] == float("inf")
+    assert calls["rejoin_within_groups"]["voxel_size"] == calls["disambiguate"]["voxel_size"] == 0.05 * 0.5
+    config.rejoin_min_matches = 120
+    pl.Cues3DPipeline.disambiguate_masks(fake, masks)
+    assert calls["rejoin_within_groups"]["min_matches"] == 120
