@@ -1,7 +1,8 @@
 """Phase-2 variants on one trained checkpoint: every training view rendered once, then each variant's 3D masks,
 disambiguation and grouping scores (ARI/NMI against the scene's GT objects) on the same renders (prints a table).
 
-    python benchmarks/phase2_variants.py --load-config RUN/config.yml [--gt-depth] [--output variants.json]
+    python benchmarks/phase2_variants.py --load-config RUN/config.yml [--gt-depth] [--phase2-pixel-stride N]
+        [--output variants.json]
 
 Phase 2 is deterministic given the renders, so each row equals what ``cues3d disambiguate --load-config
 RUN/config.yml <the row's overrides>`` reports, without rendering the views once per variant. ``--gt-depth`` adds
@@ -23,13 +24,15 @@ import cv2
 import numpy as np
 
 PAPER = dict(rejoin_within_groups=False, min_views_per_instance=1, mask_cluster_cell=0.0)
-DEFAULT = dict(rejoin_within_groups=True, min_views_per_instance=2, mask_cluster_cell=0.3)
+DEFAULT = dict(rejoin_within_groups=True, rejoin_min_matches=float("inf"), min_views_per_instance=2, mask_cluster_cell=0.3)
 VARIANTS = [
     ("paper: pairwise tree only", dict(PAPER)),
     ("tree + min-views 2", dict(PAPER, min_views_per_instance=2)),
-    ("tree + rejoin", dict(PAPER, rejoin_within_groups=True)),
-    ("tree + rejoin + min-views 2", dict(PAPER, rejoin_within_groups=True, min_views_per_instance=2)),
-    ("+ dominant 3D clusters (default)", dict(DEFAULT)),
+    ("tree + rejoin", dict(PAPER, rejoin_within_groups=True, rejoin_min_matches=50)),
+    ("tree + rejoin + min-views 2", dict(PAPER, rejoin_within_groups=True, rejoin_min_matches=50,
+                                         min_views_per_instance=2)),
+    ("+ dominant 3D clusters, rejoin with tau_n", dict(DEFAULT, rejoin_min_matches=50)),
+    ("+ rejoin without tau_n (default)", dict(DEFAULT)),
     ("default, min-views 3", dict(DEFAULT, min_views_per_instance=3)),
     ("default + depth gap <= tau_d", dict(DEFAULT, max_depth_gap=0.075)),
     ("default + depth gap <= 2 tau_d", dict(DEFAULT, max_depth_gap=0.15)),
@@ -58,6 +61,9 @@ def main() -> None:
     parser.add_argument("--load-config", type=Path, required=True, help="the run's config.yml")
     parser.add_argument("--gt-depth", action="store_true", help="also every variant with GT-depth points")
     parser.add_argument("--output", type=Path, default=None, help="also write the rows as JSON")
+    parser.add_argument("--phase2-pixel-stride", type=int, default=None,
+                        help="every variant with this stride (default: the run's config; runs saved before the "
+                             "option existed read as 1, today's cues3d-tiny uses 2)")
     args = parser.parse_args()
 
     import torch
@@ -65,6 +71,8 @@ def main() -> None:
     from cues3d_ns.runs.session import load_pipeline
 
     config, pipeline, step = load_pipeline(args.load_config, test_mode="test")
+    if args.phase2_pixel_stride is not None:
+        pipeline.config.phase2_pixel_stride = args.phase2_pixel_stride
     maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
     scene = Path(config.pipeline.datamanager.data)
     gt_dir = pipeline.config.gt_instance_dir or scene / "gt" / "instance"
@@ -110,7 +118,8 @@ def main() -> None:
                              ari_before=g["before"]["ari"] if g else nan, ari=g["after"]["ari"] if g else nan,
                              nmi=g["after"]["nmi"] if g else nan, gt_objects=g["after"]["num_true"] if g else 0,
                              seconds=round(time.time() - t, 1)))
-    print(f"\nstep {step}, {len(cache)} views rendered once; GT objects: {max(r['gt_objects'] for r in rows)}")
+    print(f"\nstep {step}, {len(cache)} views rendered once, phase-2 pixel stride {pipeline.config.phase2_pixel_stride}; "
+          f"GT objects: {max(r['gt_objects'] for r in rows)}")
     print(f"{'depth':<9}| {'variant':<40}| masks | no points | groups -> instances | ARI before -> after | NMI")
     for r in rows:
         print(f"{r['depth']:<9}| {r['variant']:<40}| {r['masks']:5d} | {r['masks_without_points']:9d} | "

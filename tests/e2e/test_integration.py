@@ -272,15 +272,16 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     before = sorted(p.name for p in run_dir.iterdir())
     script = Path(__file__).parents[2] / "benchmarks" / "phase2_variants.py"
     out = tmp_path / "variants.json"
-    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--output", out])
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--phase2-pixel-stride",
+                "2", "--output", out])
     rows = json.loads(out.read_text())
-    assert len(rows) == 16 and {r["depth"] for r in rows} == {"rendered", "gt"}
-    assert "10 views rendered once" in proc.stdout
+    assert len(rows) == 18 and {r["depth"] for r in rows} == {"rendered", "gt"}
+    assert "10 views rendered once, phase-2 pixel stride 2;" in proc.stdout
     by = {(r["depth"], r["variant"]): r for r in rows}
     paper = by[("rendered", "paper: pairwise tree only")]
     passes = by[("rendered", "tree + rejoin + min-views 2")]
     assert passes["instances"] <= paper["instances"]  # both passes only ever join (same points)
-    assert ("rendered", "+ dominant 3D clusters (default)") in by
+    assert ("rendered", "+ rejoin without tau_n (default)") in by and ("gt", "+ dominant 3D clusters, rejoin with tau_n") in by
     # NaN: no mask kept a point under that variant (a 7-step run's depth is no surface yet)
     assert all(r["ari"] != r["ari"] or -1 <= r["ari"] <= 1 for r in rows)
     assert sorted(p.name for p in run_dir.iterdir()) == before
