@@ -109,11 +109,15 @@ def test_presets_match_configs_readme():
     assert (paper.pipeline.phase2_pixel_stride, tiny.pipeline.phase2_pixel_stride) == (1, 2)
     for preset in (paper, tiny):
         assert (preset.pipeline.mask_cluster_cell, preset.pipeline.mask_cluster_min_share) == (0.3, 0.5)
+        p = preset.pipeline
+        assert (p.rejoin_within_groups, p.rejoin_min_matches, p.min_views_per_instance) == (True, float("inf"), 2)
     text = (Path(__file__).parents[2] / "configs" / "README.md").read_text()
     assert "| phase-2 pixels back-projected | every mask pixel (paper) | one per 2×2 of masks ≥ 1 % of the image, smaller masks whole |" in text
     assert "| phase-1 instance rays per step (one image) | 4,096 | 512 |" in text
     assert "| 3D points of a mask | its dominant 3D clusters: cells of 0.3, clusters ≥ ½ of the largest (beyond the paper) | same |" in text
     assert "| iterations / phase switch | 30,000 / 20,000 | 1,500 / 1,000" in text
+    assert ("| passes after the tree (beyond the paper) | instances of a group rejoin by the half-overlap rule alone "
+            "(no τ_n), then instances seen in < 2 views join their group's best-supported one | same |") in text
 
 
 def test_disambiguate_overrides_are_pipeline_fields():
