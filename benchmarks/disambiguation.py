@@ -426,8 +426,8 @@ def main(argv=None) -> int:
     rows.append((f"ours (workers={args.workers})", "full", t_par, m_par, grouping_scores(par, tids)))
     uni, t_uni, m_uni = _run(disambiguate, pts, gids, workers=args.workers, multi_match="union")
     rows.append(("ours multi_match=union", "full", t_uni, m_uni, grouping_scores(uni, tids)))
-    # The passes after the tree that training runs by default (beyond the paper; see disambiguation.py).
-    # The rejoin pass without the tree's tau_n (its default) and, for comparison, with it.
+    # The passes after the tree that training runs by default (beyond the paper; see disambiguation.py): the rejoin
+    # pass with the tree's tau_n (before session 9, for comparison) and without it (its default).
     rej_n, t_rej_n, m_rej_n = _run(rejoin_within_groups, pts, gids, par, min_matches=50)
     rows.append(("+ rejoin, also by tau_n", "full", t_rej_n, m_rej_n, grouping_scores(rej_n, tids)))
     rej, t_rej, m_rej = _run(rejoin_within_groups, pts, gids, par)

@@ -24,7 +24,8 @@ import cv2
 import numpy as np
 
 PAPER = dict(rejoin_within_groups=False, min_views_per_instance=1, mask_cluster_cell=0.0)
-DEFAULT = dict(rejoin_within_groups=True, rejoin_min_matches=float("inf"), min_views_per_instance=2, mask_cluster_cell=0.3)
+DEFAULT = dict(rejoin_within_groups=True, rejoin_min_matches=float("inf"), min_views_per_instance=2,
+               mask_cluster_cell=0.3)
 VARIANTS = [
     ("paper: pairwise tree only", dict(PAPER)),
     ("tree + min-views 2", dict(PAPER, min_views_per_instance=2)),
@@ -118,8 +119,8 @@ def main() -> None:
                              ari_before=g["before"]["ari"] if g else nan, ari=g["after"]["ari"] if g else nan,
                              nmi=g["after"]["nmi"] if g else nan, gt_objects=g["after"]["num_true"] if g else 0,
                              seconds=round(time.time() - t, 1)))
-    print(f"\nstep {step}, {len(cache)} views rendered once, phase-2 pixel stride {pipeline.config.phase2_pixel_stride}; "
-          f"GT objects: {max(r['gt_objects'] for r in rows)}")
+    print(f"\nstep {step}, {len(cache)} views rendered once, phase-2 pixel stride "
+          f"{pipeline.config.phase2_pixel_stride}; GT objects: {max(r['gt_objects'] for r in rows)}")
     print(f"{'depth':<9}| {'variant':<40}| masks | no points | groups -> instances | ARI before -> after | NMI")
     for r in rows:
         print(f"{r['depth']:<9}| {r['variant']:<40}| {r['masks']:5d} | {r['masks_without_points']:9d} | "

@@ -780,8 +780,8 @@ def rejoin_within_groups(
     on the tabletop room's second capture a bed and 24 of the floor's masks became one instance by it (the
     half-overlap rule is scale-free).  Per sweep each instance joins at most its best qualifying partner (largest
     ``o``; ties: smaller ID), as ``multi_match="best"`` does in the tree, so one under-segmented mask covering two
-    look-alikes cannot chain them in one step; sweeps repeat on the joined clouds until none joins.  Decisions of a sweep use the clouds at its start, so the result
-    does not depend on the order of the pairs.
+    look-alikes cannot chain them in one step; sweeps repeat on the joined clouds until none joins.  Decisions of a
+    sweep use the clouds at its start, so the result does not depend on the order of the pairs.
 
     Args:
         points: per mask ``(Q, 3)`` points (as given to :func:`disambiguate`).

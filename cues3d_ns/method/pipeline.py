@@ -82,7 +82,7 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     min_matches: int = 50
     """tau_n: matched-point count that joins two masks regardless of relative overlap (paper: 50)."""
     rejoin_within_groups: bool = True
-    """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the same rule until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
+    """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the tree's half-overlap rule (and rejoin-min-matches) until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
     rejoin_min_matches: float = float("inf")
     """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
     min_views_per_instance: int = 2
@@ -281,9 +281,10 @@ class Cues3DPipeline(VanillaPipeline):
         thresholds = dict(voxel_size=self.config.voxel_size * scale, match_distance=self.config.match_distance * scale,
                           min_matches=self.config.min_matches)
         ids = disambiguate(masks.points, groups, **thresholds)
-        if self.config.rejoin_within_groups:
-            ids = rejoin_within_groups(masks.points, groups, ids, **dict(thresholds,
-                                       min_matches=self.config.rejoin_min_matches))
+        if self.config.rejoin_within_groups:  # its own count rule: see rejoin_min_matches
+            ids = rejoin_within_groups(masks.points, groups, ids, voxel_size=thresholds["voxel_size"],
+                                       match_distance=thresholds["match_distance"],
+                                       min_matches=self.config.rejoin_min_matches)
         return absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
                                   min_views=self.config.min_views_per_instance)
 
