@@ -278,13 +278,10 @@ class Cues3DPipeline(VanillaPipeline):
             return np.asarray(masks.group_ids, dtype=np.int64)
         scale = self.threshold_scale()
         groups = np.asarray(masks.group_ids, dtype=np.int64)
-        thresholds = dict(voxel_size=self.config.voxel_size * scale, match_distance=self.config.match_distance * scale,
-                          min_matches=self.config.min_matches)
-        ids = disambiguate(masks.points, groups, **thresholds)
+        units = dict(voxel_size=self.config.voxel_size * scale, match_distance=self.config.match_distance * scale)
+        ids = disambiguate(masks.points, groups, **units, min_matches=self.config.min_matches)
         if self.config.rejoin_within_groups:  # its own count rule: see rejoin_min_matches
-            ids = rejoin_within_groups(masks.points, groups, ids, voxel_size=thresholds["voxel_size"],
-                                       match_distance=thresholds["match_distance"],
-                                       min_matches=self.config.rejoin_min_matches)
+            ids = rejoin_within_groups(masks.points, groups, ids, **units, min_matches=self.config.rejoin_min_matches)
         return absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
                                   min_views=self.config.min_views_per_instance)
 
