@@ -37,8 +37,10 @@ VARIANTS = [
     ("default, min-views 3", dict(DEFAULT, min_views_per_instance=3)),
     ("default + depth gap <= tau_d", dict(DEFAULT, max_depth_gap=0.075)),
     ("default + depth gap <= 2 tau_d", dict(DEFAULT, max_depth_gap=0.15)),
+    ("default, unsupported instances dropped", dict(DEFAULT, unsupported_instances="drop")),
 ]
-BASE = dict(min_accumulation=0.5, max_depth_gap=0.0, mask_erosion=0, phase2_downscale=1, skip_disambiguation=False)
+BASE = dict(min_accumulation=0.5, max_depth_gap=0.0, mask_erosion=0, phase2_downscale=1, skip_disambiguation=False,
+            unsupported_instances="join")
 
 
 def gt_points(camera, scene: Path, stem: str, units_per_metre: float) -> np.ndarray:

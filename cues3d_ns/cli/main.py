@@ -189,6 +189,8 @@ class Disambiguate:
     """Override the matched-point count that also joins two instances in that pass (inf = only the half-overlap rule)."""
     min_views_per_instance: Optional[int] = None
     """Override the views an instance needs to stand alone (1 = off)."""
+    unsupported_instances: Optional[Literal["join", "drop"]] = None
+    """Override what becomes of an instance seen in too few views: join its group's best-supported one, or drop its labels."""
 
     def main(self) -> None:
         from cues3d_ns.runs.session import load_pipeline

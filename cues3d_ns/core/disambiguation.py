@@ -106,6 +106,8 @@ _KEY_LIMIT = 1 << 62
 # Raw points voxelized at once; bounds the temporaries (~100 bytes per point, per thread).
 _CHUNK_POINTS = 1 << 21
 _MULTI_MATCH_MODES = ("best", "union")
+UNSUPPORTED_MODES = ("join", "drop")
+"""What :func:`absorb_unsupported` does with an instance seen in too few views."""
 # k-d tree queries with at least this many points also use ``workers`` threads.
 _PARALLEL_QUERY_MIN = 4096
 
@@ -856,6 +858,7 @@ def absorb_unsupported(
     frames: Union[Sequence[int], np.ndarray],
     num_points: Union[Sequence[int], np.ndarray],
     min_views: int = 2,
+    unsupported: str = "join",
 ) -> np.ndarray:
     """Instances found in fewer than ``min_views`` training views join their rendered group's best-supported one.
 
@@ -867,7 +870,9 @@ def absorb_unsupported(
     without any usable point count as seen in no view) takes the ID of the group's instance with the most views
     (ties: most points, then the smaller ID), which is what the rendered ID alone would have said; a group whose
     instances all lack support keeps them.  ``min_views=1`` turns this off (the paper: every mask that matches
-    nothing stays an instance).
+    nothing stays an instance).  ``unsupported="drop"`` gives such instances ID 0 instead (no label: their pixels
+    are left out of phase 3's cross-entropy, as masks without a valid pixel are), so a mask of wrong depth cannot
+    hand its pixels to another object of its group.
 
     Args:
         ids: per mask instance ID (e.g. from :func:`disambiguate`).
@@ -875,9 +880,10 @@ def absorb_unsupported(
         frames: per mask training view index.
         num_points: per mask number of usable 3D points (0: no geometry).
         min_views: distinct views an instance needs to stand alone.
+        unsupported: ``"join"`` (the group's best-supported instance) or ``"drop"`` (ID 0).
 
     Returns:
-        ``(L,)`` int64 IDs ``1..K`` in order of first appearance.
+        ``(L,)`` int64 IDs ``1..K`` in order of first appearance (0: dropped).
     """
     ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
     gid = np.asarray(group_ids).reshape(-1)
@@ -887,6 +893,8 @@ def absorb_unsupported(
         raise ValueError("ids, group_ids, frames and num_points must have one entry per mask")
     if min_views < 1:
         raise ValueError("min_views must be >= 1")
+    if unsupported not in UNSUPPORTED_MODES:
+        raise ValueError(f"unsupported must be one of {UNSUPPORTED_MODES}, got {unsupported!r}")
     if min_views == 1 or ids.shape[0] == 0:
         return _first_appearance_ids(ids)
     for g in np.unique(gid):
@@ -901,5 +909,8 @@ def absorb_unsupported(
             continue
         main = min(strong, key=lambda lab: (-support[lab][0], -support[lab][1], lab))
         weak = [lab for lab, (views, _) in support.items() if views < min_views]
-        ids[members[np.isin(ids[members], weak)]] = main
-    return _first_appearance_ids(ids)
+        ids[members[np.isin(ids[members], weak)]] = main if unsupported == "join" else 0
+    out = np.zeros_like(ids)
+    kept = ids != 0
+    out[kept] = _first_appearance_ids(ids[kept])
+    return out

@@ -24,6 +24,7 @@ __all__ = [
     "contingency_table",
     "grouping_scores",
     "normalized_mutual_info_score",
+    "unlabelled_as_singletons",
 ]
 
 
@@ -169,3 +170,16 @@ def grouping_scores(pred_ids, true_ids) -> Dict[str, float]:
         "num_true": int(np.unique(t).shape[0]),
         "num_unknown": int(np.count_nonzero(t == -1)) if np.issubdtype(t.dtype, np.number) else 0,
     }
+
+
+def unlabelled_as_singletons(pred_ids) -> np.ndarray:
+    """Give each mask of predicted ID 0 (left without a label) an ID of its own, so it joins no other mask.
+
+    A mask phase 2 drops is grouped with nothing: scoring the dropped masks as one cluster "0" would count pairs of
+    unrelated masks as grouped.  As singletons they lose the pairs they have with their true object, which is
+    what an unlabelled mask costs.
+    """
+    p = np.asarray(pred_ids, dtype=np.int64).reshape(-1).copy()
+    zero = np.flatnonzero(p == 0)
+    p[zero] = p.max(initial=0) + 1 + np.arange(zero.shape[0])
+    return p

@@ -144,7 +144,7 @@ def corrected_maps(
 
     Instances are numbered by decreasing total pixel area over all views (ties by ID), and only the ``max_instances``
     largest are kept (the others' pixels become 0, i.e. unlabeled), because the field has only U - 1 non-empty slots.
-    Masks that were not in ``masks`` (no valid pixel) also become 0.
+    Masks that were not in ``masks`` (no valid pixel) and masks whose new ID is 0 also become 0.
 
     Args:
         mask_maps: per training view, the (H, W) int mask label map (0 = no mask).
@@ -158,12 +158,14 @@ def corrected_maps(
     """
     new_ids = np.asarray(new_ids, dtype=np.int64)
     areas = np.asarray(masks.area, dtype=np.int64)
-    unique_ids, inverse = np.unique(new_ids, return_inverse=True)
-    total_area = np.bincount(inverse, weights=areas, minlength=len(unique_ids))
+    labelled = new_ids > 0  # ID 0: a mask phase 2 left without a label (e.g. absorb_unsupported's "drop")
+    unique_ids, inverse = np.unique(new_ids[labelled], return_inverse=True)
+    total_area = np.bincount(inverse, weights=areas[labelled], minlength=len(unique_ids))
     order = np.lexsort((unique_ids, -total_area))  # largest first, ties by ID: deterministic
     rank = np.empty(len(unique_ids), dtype=np.int64)
     rank[order] = np.arange(1, len(unique_ids) + 1)
-    global_ids = rank[inverse]
+    global_ids = np.zeros(len(new_ids), dtype=np.int64)
+    global_ids[labelled] = rank[inverse]
     global_ids[global_ids > max_instances] = 0
 
     lut_by_frame = {}

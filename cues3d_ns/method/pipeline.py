@@ -30,7 +30,7 @@ from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups
-from cues3d_ns.core.grouping_metrics import grouping_scores
+from cues3d_ns.core.grouping_metrics import grouping_scores, unlabelled_as_singletons
 from cues3d_ns.core.mask_extraction import (
     MaskSet,
     corrected_maps,
@@ -87,6 +87,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
     min_views_per_instance: int = 2
     """An instance seen in fewer distinct training views (masks without a usable 3D point: none) joins its rendered group's best-supported instance, as the rendered ID says (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
+    unsupported_instances: Literal["join", "drop"] = "join"
+    """What becomes of an instance seen in fewer than min-views-per-instance views: 'join' its rendered group's best-supported instance, or 'drop' its masks' labels (left out of phase 3's cross-entropy, like masks without a valid pixel), so a mask of wrong depth gives no pixel to another object (beyond the paper)."""
     metres_per_unit: float = 1.0
     """Metres per unit of the input poses, for threshold-units metres (1 for ScanNet/ScanNet++/Replica; COLMAP's scale is arbitrary)."""
     min_accumulation: float = 0.5
@@ -283,7 +285,8 @@ class Cues3DPipeline(VanillaPipeline):
         if self.config.rejoin_within_groups:  # its own count rule: see rejoin_min_matches
             ids = rejoin_within_groups(masks.points, groups, ids, **units, min_matches=self.config.rejoin_min_matches)
         return absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
-                                  min_views=self.config.min_views_per_instance)
+                                  min_views=self.config.min_views_per_instance,
+                                  unsupported=self.config.unsupported_instances)
 
     @torch.no_grad()
     def run_phase2(self, step: int = 0, output_dir: Optional[Path] = None, apply: bool = True,
@@ -378,7 +381,7 @@ class Cues3DPipeline(VanillaPipeline):
         return {
             "gt_dir": str(gt_dir),
             "before": grouping_scores(np.asarray(masks.group_ids), truth),
-            "after": grouping_scores(np.asarray(new_ids), truth),
+            "after": grouping_scores(unlabelled_as_singletons(new_ids), truth),
         }
 
     def after_training(self, run_dir: Path) -> None:

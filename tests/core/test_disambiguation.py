@@ -450,6 +450,22 @@ def test_absorb_unsupported_single_view_instances():
     np.testing.assert_array_equal(absorb_unsupported(ids * 10, groups, frames, npts, min_views=1), [1, 1, 1, 2, 3, 4])
 
 
+
+def test_absorb_unsupported_drop_leaves_single_view_instances_unlabelled():
+    # as test_absorb_unsupported_single_view_instances, but the weak instances 2 and 3 get ID 0 instead of joining
+    # instance 1 of their group; group 8's lone single-view instance still stays (nothing better in its group)
+    ids = np.array([1, 1, 1, 2, 3, 4])
+    groups = np.array([5, 5, 5, 5, 5, 8])
+    frames = np.array([0, 1, 2, 1, 3, 0])
+    npts = np.array([40, 30, 50, 20, 0, 10])
+    out = absorb_unsupported(ids * 3, groups, frames, npts, min_views=2, unsupported="drop")
+    np.testing.assert_array_equal(out, [1, 1, 1, 0, 0, 2])
+    # min_views=1 drops nothing
+    np.testing.assert_array_equal(absorb_unsupported(ids, groups, frames, npts, min_views=1, unsupported="drop"),
+                                  [1, 1, 1, 2, 3, 4])
+    with pytest.raises(ValueError, match="unsupported"):
+        absorb_unsupported(ids, groups, frames, npts, unsupported="keep")
+
 def test_absorb_picks_the_instance_with_most_views_then_points():
     ids = np.array([1, 1, 2, 2, 3])
     frames = np.array([0, 1, 2, 3, 4])

@@ -10,6 +10,7 @@ from cues3d_ns.core.grouping_metrics import (
     contingency_table,
     grouping_scores,
     normalized_mutual_info_score,
+    unlabelled_as_singletons,
 )
 
 
@@ -116,3 +117,12 @@ def test_matches_sklearn():
     for t, p in [([1, 1, 1], [4, 4, 4]), ([0, 1, 2], [3, 4, 5]), ([0, 0, 0], [0, 1, 2]), ([0], [0])]:
         assert adjusted_rand_score(t, p) == metrics.adjusted_rand_score(t, p)
         assert normalized_mutual_info_score(t, p) == pytest.approx(metrics.normalized_mutual_info_score(t, p))
+
+
+def test_unlabelled_masks_score_as_singletons():
+    truth = np.array([1, 1, 1, 2, 2])
+    # masks 2 and 4 left without a label (0): each its own cluster, never grouped with each other
+    p = unlabelled_as_singletons(np.array([5, 5, 0, 7, 0]))
+    assert len(set(p.tolist())) == 4 and p[2] != p[4] and p[0] == p[1] == 5
+    # scored as the partition {0,1} {2} {3} {4}, not as if the two unlabelled masks formed a group
+    assert grouping_scores(p, truth)["ari"] == pytest.approx(adjusted_rand_score(truth, np.array([5, 5, 8, 7, 9])))

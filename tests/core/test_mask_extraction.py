@@ -98,6 +98,16 @@ def test_corrected_maps_ties_go_to_the_smaller_id_and_unlisted_masks_become_zero
     assert out[0].tolist() == [[2, 1, 0]] and out[0].dtype == np.int16
 
 
+
+def test_corrected_maps_leave_masks_of_id_zero_unlabelled_and_uncounted():
+    maps = [np.array([[1, 2, 3, 3]], np.int16)]
+    ms = MaskSet(points=[np.zeros((1, 3), np.float32)] * 3, group_ids=[1, 1, 1], frame=[0, 0, 0], mask_id=[1, 2, 3],
+                 area=[1, 1, 2])
+    # mask 3 (the largest) was dropped by phase 2 (ID 0): no label, and not an instance that ranks or takes a slot
+    out, stats = corrected_maps(maps, ms, np.array([4, 9, 0]), max_instances=5)
+    assert out[0].tolist() == [[1, 2, 0, 0]]
+    assert stats == {"instances": 2, "instances_before_cap": 2, "instances_dropped": 0}
+
 def test_mask_gt_objects_is_the_majority_gt_instance_or_minus_one():
     maps = [np.array([[1, 1, 2, 2]]), np.array([[1, 1, 1, 0]])]
     gt = [np.array([[4, 4, 0, 0]]), np.array([[0, 6, 6, 6]])]

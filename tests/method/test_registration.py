@@ -168,3 +168,27 @@ def test_rejoin_pass_gets_its_own_tau_n(monkeypatch):
     config.rejoin_min_matches = 120
     pl.Cues3DPipeline.disambiguate_masks(fake, masks)
     assert calls["rejoin_within_groups"]["min_matches"] == 120
+
+
+def test_unsupported_instances_reach_phase_2(monkeypatch):
+    """--pipeline.unsupported-instances picks what absorb_unsupported does with instances seen in too few views;
+    dropped masks come back as ID 0, which phase 2's map rewrite leaves unlabelled."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from cues3d_ns.core.mask_extraction import MaskSet
+    from cues3d_ns.method import pipeline as pl
+
+    config = pl.Cues3DPipelineConfig()
+    assert config.unsupported_instances == "join" and config.min_views_per_instance == 2
+    # one group: a wall seen in views 0 and 1 (its two masks overlap), and a mask of view 2 whose depth puts it
+    # 10 units away (matches nothing, one view)
+    wall = np.stack(np.meshgrid(np.linspace(0, 1, 20), np.linspace(0, 1, 20), [0.0]), -1).reshape(-1, 3)
+    masks = MaskSet(points=[wall.astype(np.float32), (wall + [0.02, 0, 0]).astype(np.float32),
+                            (wall + [10, 0, 0]).astype(np.float32)],
+                    group_ids=[1, 1, 1], frame=[0, 1, 2], mask_id=[1, 1, 1], area=[400, 400, 400])
+    fake = SimpleNamespace(config=config, threshold_scale=lambda: 1.0)
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 1])
+    config.unsupported_instances = "drop"
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 0])
