@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups  # noqa: E402
-from cues3d_ns.core.grouping_metrics import grouping_scores  # noqa: E402
+from cues3d_ns.core.grouping_metrics import grouping_scores, unlabelled_as_singletons  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------
 # Reference implementation (loop-and-dict, as the pseudo-code reads)
@@ -435,6 +435,11 @@ def main(argv=None) -> int:
     npts = [p.shape[0] for p in pts]
     both = absorb_unsupported(rej, gids, frames, npts, min_views=2)
     rows.append(("+ absorb_unsupported(2)", "full", None, None, grouping_scores(both, tids)))
+    # Unsupported instances dropped instead (ID 0, scored as singletons: unlabelled masks group with nothing).
+    dropped = absorb_unsupported(rej, gids, frames, npts, min_views=2, unsupported="drop")
+    sc_drop = grouping_scores(unlabelled_as_singletons(dropped), tids)
+    sc_drop["num_pred"] = int(np.unique(dropped[dropped > 0]).shape[0])  # instances, not the singletons
+    rows.append(("+ absorb_unsupported drop", "full", None, None, sc_drop))
 
     if not args.skip_ref:
         # Estimate the reference cost on 5 % of the groups unless a subset size is forced.

@@ -25,19 +25,19 @@ import numpy as np
 
 PAPER = dict(rejoin_within_groups=False, min_views_per_instance=1, mask_cluster_cell=0.0)
 DEFAULT = dict(rejoin_within_groups=True, rejoin_min_matches=float("inf"), min_views_per_instance=2,
-               mask_cluster_cell=0.3)
+               unsupported_instances="drop", mask_cluster_cell=0.3)
 VARIANTS = [
     ("paper: pairwise tree only", dict(PAPER)),
     ("tree + min-views 2", dict(PAPER, min_views_per_instance=2)),
     ("tree + rejoin", dict(PAPER, rejoin_within_groups=True, rejoin_min_matches=50)),
     ("tree + rejoin + min-views 2", dict(PAPER, rejoin_within_groups=True, rejoin_min_matches=50,
                                          min_views_per_instance=2)),
-    ("+ dominant 3D clusters, rejoin with tau_n", dict(DEFAULT, rejoin_min_matches=50)),
-    ("+ rejoin without tau_n (default)", dict(DEFAULT)),
+    ("+ dominant 3D clusters, rejoin with tau_n", dict(DEFAULT, rejoin_min_matches=50, unsupported_instances="join")),
+    ("+ rejoin without tau_n", dict(DEFAULT, unsupported_instances="join")),
     ("default, min-views 3", dict(DEFAULT, min_views_per_instance=3)),
     ("default + depth gap <= tau_d", dict(DEFAULT, max_depth_gap=0.075)),
     ("default + depth gap <= 2 tau_d", dict(DEFAULT, max_depth_gap=0.15)),
-    ("default, unsupported instances dropped", dict(DEFAULT, unsupported_instances="drop")),
+    ("+ unsupported instances dropped (default)", dict(DEFAULT)),
 ]
 BASE = dict(min_accumulation=0.5, max_depth_gap=0.0, mask_erosion=0, phase2_downscale=1, skip_disambiguation=False,
             unsupported_instances="join")

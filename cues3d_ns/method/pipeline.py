@@ -86,9 +86,9 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     rejoin_min_matches: float = float("inf")
     """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
     min_views_per_instance: int = 2
-    """An instance seen in fewer distinct training views (masks without a usable 3D point: none) joins its rendered group's best-supported instance, as the rendered ID says (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
-    unsupported_instances: Literal["join", "drop"] = "join"
-    """What becomes of an instance seen in fewer than min-views-per-instance views: 'join' its rendered group's best-supported instance, or 'drop' its masks' labels (left out of phase 3's cross-entropy, like masks without a valid pixel), so a mask of wrong depth gives no pixel to another object (beyond the paper)."""
+    """An instance seen in fewer distinct training views (masks without a usable 3D point: none) has no multi-view evidence: unsupported-instances says what becomes of it (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
+    unsupported_instances: Literal["join", "drop"] = "drop"
+    """What becomes of an instance seen in fewer than min-views-per-instance views: 'drop' its masks' labels (left out of phase 3's cross-entropy, like masks without a valid pixel: a mask of wrong depth then gives no pixel to another object of its group), or 'join' its group's best-supported instance (beyond the paper; measured under Results)."""
     metres_per_unit: float = 1.0
     """Metres per unit of the input poses, for threshold-units metres (1 for ScanNet/ScanNet++/Replica; COLMAP's scale is arbitrary)."""
     min_accumulation: float = 0.5

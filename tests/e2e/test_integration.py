@@ -281,7 +281,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     paper = by[("rendered", "paper: pairwise tree only")]
     passes = by[("rendered", "tree + rejoin + min-views 2")]
     assert passes["instances"] <= paper["instances"]  # both passes only ever join (same points)
-    assert ("rendered", "+ rejoin without tau_n (default)") in by
+    assert ("rendered", "+ rejoin without tau_n") in by and ("rendered", "+ unsupported instances dropped (default)") in by
     assert ("gt", "+ dominant 3D clusters, rejoin with tau_n") in by
     # NaN: no mask kept a point under that variant (a 7-step run's depth is no surface yet)
     assert all(r["ari"] != r["ari"] or -1 <= r["ari"] <= 1 for r in rows)

@@ -111,13 +111,14 @@ def test_presets_match_configs_readme():
         assert (preset.pipeline.mask_cluster_cell, preset.pipeline.mask_cluster_min_share) == (0.3, 0.5)
         p = preset.pipeline
         assert (p.rejoin_within_groups, p.rejoin_min_matches, p.min_views_per_instance) == (True, float("inf"), 2)
+        assert p.unsupported_instances == "drop"
     text = (Path(__file__).parents[2] / "configs" / "README.md").read_text()
     assert "| phase-2 pixels back-projected | every mask pixel (paper) | one per 2×2 of masks ≥ 1 % of the image, smaller masks whole |" in text
     assert "| phase-1 instance rays per step (one image) | 4,096 | 512 |" in text
     assert "| 3D points of a mask | its dominant 3D clusters: cells of 0.3, clusters ≥ ½ of the largest (beyond the paper) | same |" in text
     assert "| iterations / phase switch | 30,000 / 20,000 | 1,500 / 1,000" in text
     assert ("| passes after the tree (beyond the paper) | instances of a group rejoin by the half-overlap rule alone "
-            "(no τ_n), then instances seen in < 2 views join their group's best-supported one | same |") in text
+            "(no τ_n), then instances seen in < 2 views lose their labels (left out of phase 3) | same |") in text
 
 
 def test_disambiguate_overrides_are_pipeline_fields():
@@ -181,7 +182,7 @@ def test_unsupported_instances_reach_phase_2(monkeypatch):
     from cues3d_ns.method import pipeline as pl
 
     config = pl.Cues3DPipelineConfig()
-    assert config.unsupported_instances == "join" and config.min_views_per_instance == 2
+    assert config.unsupported_instances == "drop" and config.min_views_per_instance == 2
     # one group: a wall seen in views 0 and 1 (its two masks overlap), and a mask of view 2 whose depth puts it
     # 10 units away (matches nothing, one view)
     wall = np.stack(np.meshgrid(np.linspace(0, 1, 20), np.linspace(0, 1, 20), [0.0]), -1).reshape(-1, 3)
@@ -189,6 +190,6 @@ def test_unsupported_instances_reach_phase_2(monkeypatch):
                             (wall + [10, 0, 0]).astype(np.float32)],
                     group_ids=[1, 1, 1], frame=[0, 1, 2], mask_id=[1, 1, 1], area=[400, 400, 400])
     fake = SimpleNamespace(config=config, threshold_scale=lambda: 1.0)
-    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 1])
-    config.unsupported_instances = "drop"
     np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 0])
+    config.unsupported_instances = "join"
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 1])
