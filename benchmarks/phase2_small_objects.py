@@ -68,8 +68,10 @@ def small_object_rows(run: Path, scene: Path, max_area: float, max_ids: int = 19
             continue
         sel = owner == o
         row = {"object": names.get(o, f"object {o}"), "id": o, "mean_area": round(mean_area, 1), "masks": int(sel.sum())}
-        if sel.any():
-            ids, counts = np.unique(z["new_id"][sel], return_counts=True)
+        labelled = sel & (z["new_id"] > 0)  # ID 0: phase 2 left the mask without a label (too few views)
+        row["unlabelled"] = int(sel.sum() - labelled.sum())
+        if labelled.any():
+            ids, counts = np.unique(z["new_id"][labelled], return_counts=True)
             main = ids[counts.argmax()]
             row.update(groups=int(len(np.unique(z["group_id"][sel]))), final_ids=int(len(ids)),
                        main_share=round(float(counts.max() / sel.sum()), 3),

@@ -153,8 +153,8 @@ def corrected_maps(
         max_instances: the most instances kept.
 
     Returns:
-        The corrected int16 maps, one per view, and a stats dict with ``instances`` (kept), ``instances_before_cap``
-        and ``instances_dropped``.
+        The corrected int16 maps, one per view, and a stats dict with ``instances`` (kept), ``instances_before_cap``,
+        ``instances_dropped`` and ``masks_unlabelled`` (masks of new ID 0).
     """
     new_ids = np.asarray(new_ids, dtype=np.int64)
     areas = np.asarray(masks.area, dtype=np.int64)
@@ -181,6 +181,7 @@ def corrected_maps(
         "instances": int(min(len(unique_ids), max_instances)),
         "instances_before_cap": int(len(unique_ids)),
         "instances_dropped": int(max(0, len(unique_ids) - max_instances)),
+        "masks_unlabelled": int(np.count_nonzero(~labelled)),
     }
     return out, stats
 

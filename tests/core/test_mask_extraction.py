@@ -84,10 +84,10 @@ def test_corrected_maps_numbers_instances_by_total_area_and_caps_them():
     new_ids = np.array([40, 30, 30, 40])
     out, stats = corrected_maps(maps, ms, new_ids, max_instances=10)
     assert out[0].tolist() == [[1, 1, 1, 2]] and out[1].tolist() == [[2, 2, 1, 1]]
-    assert stats == {"instances": 2, "instances_before_cap": 2, "instances_dropped": 0}
+    assert stats == {"instances": 2, "instances_before_cap": 2, "instances_dropped": 0, "masks_unlabelled": 0}
     capped, stats = corrected_maps(maps, ms, new_ids, max_instances=1)
     assert capped[0].tolist() == [[1, 1, 1, 0]] and capped[1].tolist() == [[0, 0, 1, 1]]
-    assert stats == {"instances": 1, "instances_before_cap": 2, "instances_dropped": 1}
+    assert stats == {"instances": 1, "instances_before_cap": 2, "instances_dropped": 1, "masks_unlabelled": 0}
 
 
 def test_corrected_maps_ties_go_to_the_smaller_id_and_unlisted_masks_become_zero():
@@ -106,7 +106,7 @@ def test_corrected_maps_leave_masks_of_id_zero_unlabelled_and_uncounted():
     # mask 3 (the largest) was dropped by phase 2 (ID 0): no label, and not an instance that ranks or takes a slot
     out, stats = corrected_maps(maps, ms, np.array([4, 9, 0]), max_instances=5)
     assert out[0].tolist() == [[1, 2, 0, 0]]
-    assert stats == {"instances": 2, "instances_before_cap": 2, "instances_dropped": 0}
+    assert stats == {"instances": 2, "instances_before_cap": 2, "instances_dropped": 0, "masks_unlabelled": 1}
 
 def test_mask_gt_objects_is_the_majority_gt_instance_or_minus_one():
     maps = [np.array([[1, 1, 2, 2]]), np.array([[1, 1, 1, 0]])]
