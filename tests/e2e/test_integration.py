@@ -275,7 +275,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--phase2-pixel-stride",
                 "2", "--output", out])
     rows = json.loads(out.read_text())
-    assert len(rows) == 20 and {r["depth"] for r in rows} == {"rendered", "gt"}
+    assert len(rows) == 26 and {r["depth"] for r in rows} == {"rendered", "gt"}
     assert "10 views rendered once, phase-2 pixel stride 2;" in proc.stdout
     by = {(r["depth"], r["variant"]): r for r in rows}
     paper = by[("rendered", "paper: pairwise tree only")]
@@ -283,6 +283,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     assert passes["instances"] <= paper["instances"]  # both passes only ever join (same points)
     assert ("rendered", "+ rejoin without tau_n") in by and ("rendered", "+ unsupported instances dropped (default)") in by
     assert ("gt", "+ dominant 3D clusters, rejoin with tau_n") in by
+    assert ("rendered", "default, tree without tau_n") in by
     # NaN: no mask kept a point under that variant (a 7-step run's depth is no surface yet)
     assert all(r["ari"] != r["ari"] or -1 <= r["ari"] <= 1 for r in rows)
     assert sorted(p.name for p in run_dir.iterdir()) == before
