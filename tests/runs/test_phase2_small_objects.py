@@ -53,7 +53,12 @@ def test_small_thing_merged_into_its_table_has_owner_share_one_half(tmp_path):
              group_id=np.array([1, 2, 2, 1, 2, 2]), new_id=np.array([4, 9, 9, 4, 9, 9]), area=np.array([12, 8, 4] * 2))
     rows = _script().small_object_rows(run, scene, max_area=6)
     # the wall is stuff and the table (8 px) is not small: only the cup is reported
-    assert rows == [{"object": "cup_1", "id": 5, "mean_area": 4.0, "masks": 2, "groups": 1, "final_ids": 1,
-                     "main_share": 1.0, "owner_share": 0.5}]
+    assert rows == [{"object": "cup_1", "id": 5, "mean_area": 4.0, "masks": 2, "unlabelled": 0, "groups": 1,
+                     "final_ids": 1, "main_share": 1.0, "owner_share": 0.5}]
     rows = _script().small_object_rows(run, scene, max_area=100)
     assert [(r["object"], r["owner_share"]) for r in rows] == [("cup_1", 0.5), ("table_1", 0.5)]
+    # phase 2 left the second view's cup mask without a label (ID 0): counted, never the main instance (9: 2 table + 1 cup)
+    np.savez(run / "phase2_masks.npz", frame=np.array([0, 0, 0, 1, 1, 1]), mask_id=np.array([1, 2, 3, 1, 2, 3]),
+             group_id=np.array([1, 2, 2, 1, 2, 2]), new_id=np.array([4, 9, 9, 4, 9, 0]), area=np.array([12, 8, 4] * 2))
+    (cup,) = _script().small_object_rows(run, scene, max_area=6)
+    assert (cup["unlabelled"], cup["final_ids"], cup["main_share"], cup["owner_share"]) == (1, 1, 0.5, 0.333)
