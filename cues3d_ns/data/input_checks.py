@@ -267,7 +267,7 @@ def check_training_inputs(pipeline: Any, mask_stats: Dict[str, int]) -> List[str
 
 
 # ---------------------------------------------------------------------------------------------------- what phase 2 loses
-PHASE2_LOSS_KEYS = ("instances_dropped", "masks_without_points", "masks_unsupported", "frames_without_points",
+PHASE2_LOSS_KEYS = ("instances_dropped", "masks_without_points", "masks_unlabelled", "frames_without_points",
                     "frames_capped", "masks_dropped_at_read")
 """Phase-2 counts that lose information; printed on the console and logged as Phase2/<key> scalars."""
 
@@ -278,7 +278,7 @@ def phase2_losses(mask_maps: Sequence[np.ndarray], mask_frames: Sequence[int], c
 
     - ``instances_dropped``: instances beyond U − 1 after disambiguation (their pixels become unlabelled);
     - ``masks_without_points``: 2D masks with no valid pixel (opacity / depth tests), absent from M̃;
-    - ``masks_unsupported``: masks of instances seen in too few views that phase 2 left without a label (M̃ = 0);
+    - ``masks_unlabelled``: masks phase 2 left without a label (new ID 0: instances seen in too few views);
     - ``frames_without_points``: training frames with masks of which none has a valid pixel;
     - ``frames_capped`` / ``masks_dropped_at_read``: frames with more than U − 1 masks and the masks dropped
       from them when the masks were read.
@@ -300,7 +300,7 @@ def phase2_losses(mask_maps: Sequence[np.ndarray], mask_frames: Sequence[int], c
     return {
         "instances_dropped": int(corrected_stats.get("instances_dropped", 0)),
         "masks_without_points": int(max(0, masks_in_maps - len(mask_frames))),
-        "masks_unsupported": int(corrected_stats.get("masks_unlabelled", 0)),
+        "masks_unlabelled": int(corrected_stats.get("masks_unlabelled", 0)),
         "frames_without_points": int(frames_without),
         "frames_capped": int(read_stats.get("frames_truncated", 0)),
         "masks_dropped_at_read": int(read_stats.get("masks_dropped", 0)),
@@ -315,8 +315,8 @@ def describe_phase2_losses(losses: Dict[str, int], max_ids: int) -> Optional[str
                      "are unlabelled in phase 3)")
     if losses["masks_without_points"]:
         parts.append(f"{losses['masks_without_points']} masks without a valid rendered pixel (not in M̃)")
-    if losses.get("masks_unsupported"):
-        parts.append(f"{losses['masks_unsupported']} masks of instances seen in too few views (unlabelled in phase 3)")
+    if losses["masks_unlabelled"]:
+        parts.append(f"{losses['masks_unlabelled']} masks of instances seen in too few views (unlabelled in phase 3)")
     if losses["frames_without_points"]:
         parts.append(f"{losses['frames_without_points']} frames without any valid pixel")
     if losses["frames_capped"]:

@@ -117,7 +117,7 @@ def test_phase2_losses_hand_counted():
     # frame 0 has masks 1, 2, 3 of which 1 and 3 got points; frame 1's only mask got none; frame 2 has no mask
     losses = input_checks.phase2_losses(maps, [0, 0], {"instances_dropped": 4, "masks_unlabelled": 3},
                                         {"frames_truncated": 1, "masks_dropped": 7})
-    assert losses == {"instances_dropped": 4, "masks_without_points": 2, "masks_unsupported": 3,
+    assert losses == {"instances_dropped": 4, "masks_without_points": 2, "masks_unlabelled": 3,
                       "frames_without_points": 1, "frames_capped": 1, "masks_dropped_at_read": 7}
     line = input_checks.describe_phase2_losses(losses, 199)
     assert line.startswith("Phase 2 lost: 4 instances beyond U − 1 = 199") and "7 smallest dropped" in line
