@@ -37,12 +37,14 @@ VARIANTS = [
     ("default, min-views 3", dict(DEFAULT, min_views_per_instance=3)),
     ("default + depth gap <= tau_d", dict(DEFAULT, max_depth_gap=0.075)),
     ("default + depth gap <= 2 tau_d", dict(DEFAULT, max_depth_gap=0.15)),
+    ("default + depth gap <= 2 tau_d, emptied masks kept", dict(DEFAULT, max_depth_gap=0.15, depth_gap_keeps_masks=True)),
     ("+ unsupported instances dropped (default)", dict(DEFAULT)),
     ("default, tree tau_n 100", dict(DEFAULT, min_matches=100)),
     ("default, tree tau_n 200", dict(DEFAULT, min_matches=200)),
     ("default, tree without tau_n", dict(DEFAULT, min_matches=1 << 30)),
 ]
-BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, mask_erosion=0, phase2_downscale=1, skip_disambiguation=False,
+BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, depth_gap_keeps_masks=False, mask_erosion=0,
+            phase2_downscale=1, skip_disambiguation=False,
             unsupported_instances="join")
 
 

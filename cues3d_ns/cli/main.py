@@ -169,6 +169,8 @@ class Disambiguate:
     """Override the opacity a pixel needs to become a 3D point."""
     max_depth_gap: Optional[float] = None
     """Override the largest median-vs-expected depth gap of a pixel that becomes a 3D point (0 = off)."""
+    depth_gap_keeps_masks: Optional[bool] = None
+    """Override whether a mask the depth-gap test would empty keeps its opacity-test pixels."""
     mask_erosion: Optional[int] = None
     """Override the erosion of 2D masks before back-projection (pixels)."""
     min_piece_fraction: Optional[float] = None

@@ -258,6 +258,25 @@ def usable_depth(accumulation: np.ndarray, depth: np.ndarray, expected_depth: np
     return keep
 
 
+def spare_emptied_masks(mask_map: np.ndarray, kept: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """(H, W) bool: ``kept``, plus the ``fallback`` pixels of every mask that ``kept`` leaves without a pixel.
+
+    A pixel filter should remove unreliable points, not whole views of an object: a mask left without a point leaves
+    M̃ and so loses its label in phase 3. On the tabletop room the median/expected depth-gap test empties mostly the
+    ceiling's masks (its rendered depth lies metres behind in every view), and the ceiling's 2D IoU dropped with them.
+
+    Args:
+        mask_map: (H, W) int mask label map (0 = no mask).
+        kept: (H, W) bool, the pixels the strict test keeps.
+        fallback: (H, W) bool, the pixels a looser test keeps (e.g. opacity alone).
+    """
+    labels = np.asarray(mask_map).astype(np.int64)
+    size = int(labels.max(initial=0)) + 1
+    emptied = (np.bincount(labels[kept], minlength=size) == 0) & (np.bincount(labels[fallback], minlength=size) > 0)
+    emptied[0] = False
+    return kept | (fallback & emptied[labels])
+
+
 def dominant_clusters(points: np.ndarray, cell: float, min_share: float = 0.5) -> np.ndarray:
     """(Q,) bool of the points of one mask that lie in its dominant 3D clusters.
 

@@ -40,6 +40,7 @@ from cues3d_ns.core.mask_extraction import (
     mask_gt_objects,
     phase2_pixels,
     resize_labels,
+    spare_emptied_masks,
     usable_depth,
 )
 from cues3d_ns.core.palette import colorize_ids
@@ -95,6 +96,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Pixels whose rendered opacity is below this have no reliable depth and are left out of the 3D masks."""
     max_depth_gap: float = 0.0
     """Also leave out pixels whose median and expected rendered depth differ by more than this, in threshold-units (0 = off)."""
+    depth_gap_keeps_masks: bool = False
+    """With max-depth-gap: a mask the depth-gap test would leave without a point keeps the pixels the opacity test keeps, so the filter never takes a mask out of M̃ (beyond the paper)."""
     mask_erosion: int = 0
     """Shrink each 2D mask by this many pixels before back-projection (boundary pixels often carry the depth behind)."""
     min_piece_fraction: float = 50 / (640 * 480)
@@ -242,9 +245,12 @@ class Cues3DPipeline(VanillaPipeline):
                 # Which pixels become points: pieces and boundaries filtered at the input resolution, then the depth.
                 points_from = drop_small_pieces(mask_map, round(self.config.min_piece_fraction * mask_map.size))
                 points_from = erode_masks(points_from, self.config.mask_erosion)
-                valid = resize_labels(points_from, height, width) > 0
-                valid &= usable_depth(rendered["accumulation"], rendered["depth"], rendered["expected_depth"],
-                                      self.config.min_accumulation, self.config.max_depth_gap * scale)
+                in_masks = resize_labels(points_from, height, width) > 0
+                valid = in_masks & usable_depth(rendered["accumulation"], rendered["depth"], rendered["expected_depth"],
+                                                self.config.min_accumulation, self.config.max_depth_gap * scale)
+                if self.config.depth_gap_keeps_masks and self.config.max_depth_gap > 0:
+                    valid = spare_emptied_masks(small_map, valid,
+                                                in_masks & (rendered["accumulation"] >= self.config.min_accumulation))
                 masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel,
                                 rendered=pixels, cluster_cell=self.config.mask_cluster_cell * scale,
                                 cluster_min_share=self.config.mask_cluster_min_share)

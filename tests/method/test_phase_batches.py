@@ -11,6 +11,7 @@ from cues3d_ns.core.mask_extraction import (
     erode_masks,
     phase2_pixels,
     resize_labels,
+    spare_emptied_masks,
     usable_depth,
 )
 from cues3d_ns.method.datamanager import sample_labelled_pixels
@@ -235,6 +236,16 @@ def test_usable_depth_needs_opacity_and_agreeing_depths():
     expected = np.array([[2.05, 3.0, 2.0]])
     assert usable_depth(acc, median, expected, 0.5).tolist() == [[True, True, False]]
     assert usable_depth(acc, median, expected, 0.5, max_depth_gap=0.1).tolist() == [[True, False, False]]
+
+
+def test_spare_emptied_masks_gives_back_only_masks_the_strict_test_emptied():
+    # mask 1 keeps one strict pixel; mask 2 loses all of them (it gets back its opacity-only pixels, not its
+    # transparent one); mask 3 has no pixel under either test and stays empty; 0 is never a mask
+    labels = np.array([[1, 1, 2, 2, 2, 3, 0]])
+    strict = np.array([[True, False, False, False, False, False, True]])
+    loose = np.array([[True, True, True, True, False, False, True]])
+    assert spare_emptied_masks(labels, strict, loose).tolist() == [[True, False, True, True, False, False, True]]
+    assert spare_emptied_masks(labels, loose, loose).tolist() == loose.tolist()
 
 
 def test_resize_labels_is_nearest_neighbour():
