@@ -39,7 +39,18 @@ def test_fast_hash_encoding_is_bit_identical_to_nerfstudio(levels, log2_table, m
     out_a, out_b = ours(xa), theirs(xb)
     assert torch.equal(out_a, out_b)
     w = torch.randn_like(out_a)
-    (out_a * w).sum().backward()
-    (out_b * w).sum().backward()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # bit for bit is a single-threaded claim (see below)
+    try:
+        (out_a * w).sum().backward()
+        (out_b * w).sum().backward()
+    finally:
+        torch.set_num_threads(threads)
     assert torch.equal(ours.hash_table.grad, theirs.hash_table.grad)
     assert torch.equal(xa.grad, xb.grad)
+    # With several threads the table's scatter-add does not sum in an order fixed by the index values alone (the
+    # two index tensors are equal in value and still give other sums on 2 cores): agreement to float rounding.
+    ours.hash_table.grad = theirs.hash_table.grad = None
+    (ours(x) * w).sum().backward()
+    (theirs(x) * w).sum().backward()
+    assert torch.allclose(ours.hash_table.grad, theirs.hash_table.grad, rtol=1e-5, atol=1e-6)
