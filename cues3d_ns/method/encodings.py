@@ -9,7 +9,8 @@ the corners from those products, and reduces with ``& (T - 1)``, equal to ``% T`
 nerfstudio uses (two's complement: ``x & (2^k - 1) == x mod 2^k`` also for negative ``x``). The 8 gathers and the
 trilinear interpolation are nerfstudio's, in the same order, so outputs *and* gradients are bit-identical
 (gradients single-threaded: with several CPU threads the table's scatter-add may sum in another order, and its
-gradient agrees to float rounding; tests/method/test_contraction.py); parameters and buffers are the same, so checkpoints are unchanged.
+gradient agrees to float rounding; tests/method/test_contraction.py); parameters and buffers are the same, so
+checkpoints are unchanged.
 """
 
 from __future__ import annotations

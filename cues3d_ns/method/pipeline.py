@@ -248,9 +248,10 @@ class Cues3DPipeline(VanillaPipeline):
                 in_masks = resize_labels(points_from, height, width) > 0
                 valid = in_masks & usable_depth(rendered["accumulation"], rendered["depth"], rendered["expected_depth"],
                                                 self.config.min_accumulation, self.config.max_depth_gap * scale)
-                if self.config.depth_gap_keeps_masks and self.config.max_depth_gap > 0:
-                    valid = spare_emptied_masks(small_map, valid,
-                                                in_masks & (rendered["accumulation"] >= self.config.min_accumulation))
+                if self.config.depth_gap_keeps_masks and self.config.max_depth_gap > 0:  # fallback: opacity alone
+                    opaque = usable_depth(rendered["accumulation"], rendered["depth"], rendered["expected_depth"],
+                                          self.config.min_accumulation)
+                    valid = spare_emptied_masks(small_map, valid, in_masks & opaque)
                 masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel,
                                 rendered=pixels, cluster_cell=self.config.mask_cluster_cell * scale,
                                 cluster_min_share=self.config.mask_cluster_min_share)

@@ -284,6 +284,11 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     assert ("rendered", "+ rejoin without tau_n") in by and ("rendered", "+ unsupported instances dropped (default)") in by
     assert ("gt", "+ dominant 3D clusters, rejoin with tau_n") in by
     assert ("rendered", "default, tree without tau_n") in by
+    # keeping the masks the depth-gap test empties: exactly the masks of the opacity test alone keep points
+    for depth in ("rendered", "gt"):
+        kept = by[(depth, "default + depth gap <= 2 tau_d, emptied masks kept")]["masks"]
+        assert kept == by[(depth, "+ unsupported instances dropped (default)")]["masks"]
+        assert kept >= by[(depth, "default + depth gap <= 2 tau_d")]["masks"]
     # NaN: no mask kept a point under that variant (a 7-step run's depth is no surface yet)
     assert all(r["ari"] != r["ari"] or -1 <= r["ari"] <= 1 for r in rows)
     assert sorted(p.name for p in run_dir.iterdir()) == before
