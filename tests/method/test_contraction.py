@@ -38,6 +38,13 @@ def test_fast_hash_encoding_is_bit_identical_to_nerfstudio(levels, log2_table, m
     xa, xb = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
     out_a, out_b = ours(xa), theirs(xb)
     assert torch.equal(out_a, out_b)
+    with torch.no_grad():  # the inference path (one gather, int32 indices): the same values
+        assert torch.equal(ours(x), theirs(x))
+    ours.hash_table.requires_grad_(False)  # a frozen table takes the inference path, and positions keep a gradient
+    xc = x.clone().requires_grad_(True)
+    out_c = ours(xc)
+    assert torch.equal(out_c, out_b)
+    ours.hash_table.requires_grad_(True)
     w = torch.randn_like(out_a)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # bit for bit is a single-threaded claim (see below)
@@ -48,6 +55,8 @@ def test_fast_hash_encoding_is_bit_identical_to_nerfstudio(levels, log2_table, m
         torch.set_num_threads(threads)
     assert torch.equal(ours.hash_table.grad, theirs.hash_table.grad)
     assert torch.equal(xa.grad, xb.grad)
+    (out_c * w).sum().backward()
+    assert torch.equal(xc.grad, xb.grad)
     # With several threads the table's scatter-add does not sum in an order fixed by the index values alone (the
     # two index tensors are equal in value and still give other sums on 2 cores): agreement to float rounding.
     ours.hash_table.grad = theirs.hash_table.grad = None
