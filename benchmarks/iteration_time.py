@@ -1,11 +1,12 @@
 """Time per training iteration: cues3d-tiny (phase 1 and phase 3) vs plain Nerfacto with the same sampling.
 
-    python benchmarks/iteration_time.py [--scene DIR] [--steps 30] [--warmup 5] [--device cpu]
+    python benchmarks/iteration_time.py [--scene DIR] [--steps 30] [--warmup 5] [--device cpu] [--keep-freed-memory off]
 
 Builds each trainer in this process on the same generated scene (``cues3d synth`` at 160x120 unless --scene is
 given), runs ``Trainer.train_iteration`` (forward + backward + optimizer step; no eval, no logging) and prints a
 table. The Nerfacto baseline uses cues3d-tiny's exact Nerfacto settings (rays, samples, hash grids) and the same
 VanillaDataManager, so the difference is the instance head and its loss. Also times phase-2 rendering per view.
+Every row runs under the same allocator setting (``--keep-freed-memory``; on CPU cues3d runs keep freed memory).
 """
 
 from __future__ import annotations
@@ -72,7 +73,14 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--render-views", type=int, default=3)
+    parser.add_argument("--keep-freed-memory", choices=("auto", "on", "off"), default="auto",
+                        help="glibc keeps freed memory (cues3d_ns/method/cpu_memory.py) for every row alike; auto = on for CPU, as cues3d runs do")
     args = parser.parse_args()
+    keep = args.keep_freed_memory == "on" or (args.keep_freed_memory == "auto" and args.device == "cpu")
+    if keep:  # before the Nerfacto rows too: a cues3d pipeline would switch it on process-wide at its first build
+        from cues3d_ns.method.cpu_memory import keep_freed_memory
+
+        print("keep_freed_memory:", keep_freed_memory())
 
     from cues3d_ns.cli import train_config
     from cues3d_ns.data.synth import generate_scene
@@ -84,7 +92,9 @@ def main() -> None:
     torch.manual_seed(0)
 
     def tiny():
-        return train_config(scene, tmp / "runs", method="cues3d-tiny", device=args.device)
+        config = train_config(scene, tmp / "runs", method="cues3d-tiny", device=args.device)
+        config.pipeline.keep_freed_memory = "on" if keep else "off"
+        return config
 
     rows = []
     t_base, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup)

@@ -48,6 +48,7 @@ from cues3d_ns.core.semantics import VoteRule
 from cues3d_ns.data import input_checks
 from cues3d_ns.io import layout, safe_io
 from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
+from cues3d_ns.method.cpu_memory import keep_freed_memory
 from cues3d_ns.method.datamanager import (
     INSTANCE_INDICES,
     INSTANCE_RAY_BUNDLE,
@@ -116,6 +117,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Semantic voting after training: each view's vote goes to the class overlapping the instance most ('overlap', paper Sec. 3.5) or of highest IoU with it ('iou': a small instance spilling onto the table under it still votes its own class)."""
     deterministic: Literal["auto", "on", "off"] = "auto"
     """torch's deterministic algorithms: 'auto' = on for CPU runs (same seed, bit-identical run; without it the hash grids' multi-threaded backward sums in varying order), off on CUDA (tinycudann's hash-grid backward uses atomics either way)."""
+    keep_freed_memory: Literal["auto", "on", "off"] = "auto"
+    """glibc's malloc keeps freed memory in the process (cpu_memory.py): 'auto' = on for CPU runs, where large per-step tensors otherwise fault in fresh pages each step (renders ~1.5x faster, same values); off on CUDA, whose tensors live in torch's caching allocator anyway."""
     save_corrected_maps: bool = True
     """Write the corrected maps M̃ as 16-bit PNGs into the run directory (for inspection)."""
     gt_instance_dir: Optional[Path] = None
@@ -137,6 +140,8 @@ class Cues3DPipeline(VanillaPipeline):
         if config.deterministic == "on" or (config.deterministic == "auto" and torch.device(device).type == "cpu"):
             # Process-wide, like torch's own switch; warn_only: an op without a deterministic kernel warns, not fails.
             torch.use_deterministic_algorithms(True, warn_only=True)
+        if config.keep_freed_memory == "on" or (config.keep_freed_memory == "auto" and torch.device(device).type == "cpu"):
+            keep_freed_memory()  # process-wide too; before the model allocates anything large
         super().__init__(config, device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          grad_scaler=grad_scaler)
         self.labels = LabelStore()
