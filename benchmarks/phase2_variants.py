@@ -2,7 +2,7 @@
 disambiguation and grouping scores (ARI/NMI against the scene's GT objects) on the same renders (prints a table).
 
     python benchmarks/phase2_variants.py --load-config RUN/config.yml [--gt-depth] [--phase2-pixel-stride N]
-        [--output variants.json]
+        [--output variants.json] [--variants NAME_PART ...]
 
 Phase 2 is deterministic given the renders, so each row equals what ``cues3d disambiguate --load-config
 RUN/config.yml <the row's overrides>`` reports, without rendering the views once per variant. ``--gt-depth`` adds
@@ -42,10 +42,12 @@ VARIANTS = [
     ("default, tree tau_n 100", dict(DEFAULT, min_matches=100)),
     ("default, tree tau_n 200", dict(DEFAULT, min_matches=200)),
     ("default, tree without tau_n", dict(DEFAULT, min_matches=1 << 30)),
+    ("default + rejoin same class: stuff", dict(DEFAULT, rejoin_same_class="stuff")),
+    ("default + rejoin same class: all", dict(DEFAULT, rejoin_same_class="all")),
 ]
 BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, depth_gap_keeps_masks=False, mask_erosion=0,
             phase2_downscale=1, skip_disambiguation=False,
-            unsupported_instances="join")
+            unsupported_instances="join", rejoin_same_class="off")
 
 
 def gt_points(camera, scene: Path, stem: str, units_per_metre: float) -> np.ndarray:
@@ -72,7 +74,12 @@ def main() -> None:
     parser.add_argument("--phase2-pixel-stride", type=int, default=None,
                         help="every variant with this stride (default: the run's config; runs saved before the "
                              "option existed read as 1, today's cues3d-tiny uses 2)")
+    parser.add_argument("--save-dir", type=Path, default=None,
+                        help="keep each variant's phase-2 files (summary, mask table, corrected maps) in DIR/<depth>_<n>")
+    parser.add_argument("--variants", nargs="*", default=None,
+                        help="only the variants whose name contains one of these strings (default: all)")
     args = parser.parse_args()
+    variants = [v for v in VARIANTS if args.variants is None or any(k in v[0] for k in args.variants)]
 
     import torch
 
@@ -113,11 +120,12 @@ def main() -> None:
     scratch = tempfile.TemporaryDirectory()  # phase 2's files go here, never into the run
     for depth in ("rendered", "gt") if args.gt_depth else ("rendered",):
         state["gt"] = depth == "gt"
-        for name, overrides in VARIANTS:
+        for name, overrides in variants:
             for key, value in {**BASE, **overrides}.items():
                 setattr(pipeline.config, key, value)
             t = time.time()
-            stats = pipeline.run_phase2(step=step, output_dir=Path(scratch.name), apply=False, mask_maps=maps)
+            out = Path(scratch.name) if args.save_dir is None else args.save_dir / f"{depth}_{VARIANTS.index((name, overrides))}"
+            stats = pipeline.run_phase2(step=step, output_dir=out, apply=False, mask_maps=maps)
             g = stats.get("grouping")  # None when no mask kept a point (e.g. a barely trained run)
             nan = float("nan")
             rows.append(dict(depth=depth, variant=name, masks=stats["masks"],

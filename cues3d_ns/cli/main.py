@@ -193,6 +193,8 @@ class Disambiguate:
     """Override the views an instance needs to stand alone (1 = off)."""
     unsupported_instances: Optional[Literal["join", "drop"]] = None
     """Override what becomes of an instance seen in too few views: join its group's best-supported one, or drop its labels."""
+    rejoin_same_class: Optional[Literal["off", "stuff", "all"]] = None
+    """Override the last pass over instances of one semantic class across rendered groups (stuff: wall, floor, ceiling)."""
 
     def main(self) -> None:
         from cues3d_ns.runs.session import load_pipeline

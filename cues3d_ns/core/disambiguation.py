@@ -97,6 +97,7 @@ __all__ = [
     "absorb_unsupported",
     "disambiguate",
     "disambiguate_group",
+    "rejoin_same_class",
     "rejoin_within_groups",
     "voxel_downsample",
 ]
@@ -852,6 +853,70 @@ def rejoin_within_groups(
     return _first_appearance_ids(ids)
 
 
+def rejoin_same_class(
+    points: Sequence[np.ndarray],
+    ids: Union[Sequence[int], np.ndarray],
+    mask_classes: Union[Sequence[int], np.ndarray],
+    voxel_size: float = 0.05,
+    match_distance: float = 0.075,
+    min_matches: float = float("inf"),
+    classes: Optional[Sequence[int]] = None,
+) -> np.ndarray:
+    """Instances of one semantic class join across rendered groups by :func:`rejoin_within_groups`' rule.
+
+    Every pass above keeps the rendered groups apart, so an object the instance field gave two slots -- on the
+    tabletop room the floor, seen in 110 masks under one rendered ID and 50 under another -- stays two instances.
+    Comparing 3D overlap across groups alone cannot repair it: things standing on the floor or on a chair lie as
+    much within ``match_distance`` of it as its other half does.  Here the 2D semantic maps, which the method reads
+    anyway (Sec. 3.5), separate those cases: each instance takes the class most of its masks vote for (each mask's
+    class from :func:`cues3d_ns.core.semantics.mask_classes`; class 0 does not vote; ties → smaller class), and
+    only instances of the same class are compared, all pairs, with the rejoin pass's half-overlap rule (the
+    smaller instance's voxels within ``match_distance`` of the larger's; best partner per sweep; sweeps until none
+    joins).  Instances without a class, and masks without an ID (0: dropped by :func:`absorb_unsupported`), join
+    nothing.  ``classes`` limits the pass to some classes (the pipeline passes the stuff classes): on the tabletop
+    room, with every class, look-alike things whose instances carry a few stray points (two chairs, two pairs of
+    toys) joined as well.
+
+    Args:
+        points: per mask ``(Q, 3)`` points (as given to :func:`disambiguate`).
+        ids: per mask instance ID (0 = no instance), e.g. from :func:`absorb_unsupported`.
+        mask_classes: per mask semantic class (0 = none).
+        voxel_size, match_distance, min_matches: as in :func:`rejoin_within_groups` (same units).
+        classes: the classes whose instances are compared (None: every class but 0).
+
+    Returns:
+        ``(L,)`` int64 IDs ``1..K`` in order of first appearance (0 stays 0).
+    """
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    cls = np.asarray(mask_classes, dtype=np.int64).reshape(-1)
+    if ids.shape[0] != len(points) or cls.shape[0] != len(points):
+        raise ValueError(f"got {len(points)} point arrays, {ids.shape[0]} ids and {cls.shape[0]} mask classes")
+    out = np.zeros_like(ids)
+    kept = np.flatnonzero(ids != 0)
+    if kept.shape[0] == 0:
+        return out
+    labs, inverse = np.unique(ids[kept], return_inverse=True)
+    votes = np.zeros((labs.shape[0], int(cls.max(initial=0)) + 1), dtype=np.int64)
+    voting = cls[kept] > 0
+    np.add.at(votes, (inverse[voting], cls[kept][voting]), 1)
+    inst_class = np.where(votes.any(axis=1), votes.argmax(axis=1), 0)
+    if classes is not None:
+        inst_class = np.where(np.isin(inst_class, np.asarray(list(classes), dtype=np.int64)), inst_class, 0)
+    # The partition the rejoin pass works in: the instance's class, or the instance alone when it has none.
+    partition = np.where(inst_class > 0, inst_class, -1 - np.arange(labs.shape[0]))[inverse]
+    joined = rejoin_within_groups([points[i] for i in kept.tolist()], partition, ids[kept], voxel_size=voxel_size,
+                                  match_distance=match_distance, min_matches=min_matches)
+    out[kept] = joined
+    return _renumber_keeping_zero(out)
+
+
+def _renumber_keeping_zero(ids: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(ids)
+    kept = ids != 0
+    out[kept] = _first_appearance_ids(ids[kept])
+    return out
+
+
 def absorb_unsupported(
     ids: Union[Sequence[int], np.ndarray],
     group_ids: Union[Sequence[int], np.ndarray],
@@ -910,7 +975,4 @@ def absorb_unsupported(
         main = min(strong, key=lambda lab: (-support[lab][0], -support[lab][1], lab))
         weak = [lab for lab, (views, _) in support.items() if views < min_views]
         ids[members[np.isin(ids[members], weak)]] = main if unsupported == "join" else 0
-    out = np.zeros_like(ids)
-    kept = ids != 0
-    out[kept] = _first_appearance_ids(ids[kept])
-    return out
+    return _renumber_keeping_zero(ids)

@@ -165,6 +165,49 @@ def voting_matrix(
     return votes
 
 
+def mask_classes(
+    mask_maps: Sequence[np.ndarray],
+    semantic_maps: Sequence[np.ndarray],
+    frames: Sequence[int],
+    mask_ids: Sequence[int],
+    num_classes: int,
+    ignore_class: Optional[int] = 0,
+) -> np.ndarray:
+    """The class each 2D mask overlaps most in its own view's semantic map (the paper's per-view vote, for masks).
+
+    Args:
+        mask_maps: per view, the 2D mask map M_n (0 = no mask).
+        semantic_maps: per view, the 2D semantic map S_n (classes 0..num_classes-1), same shape as M_n.
+        frames, mask_ids: per mask, its view and its ID in that view's map.
+        num_classes: C, the number of classes including class 0.
+        ignore_class: the class whose pixels never count (None: every class counts).
+
+    Returns:
+        ``(L,)`` int64 class per mask; ties → smaller class ID; 0 for a mask with no counted pixel.
+    """
+    frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+    mask_ids = np.asarray(mask_ids, dtype=np.int64).reshape(-1)
+    if frames.shape != mask_ids.shape:
+        raise ValueError(f"{frames.shape[0]} frames but {mask_ids.shape[0]} mask IDs")
+    out = np.zeros(frames.shape[0], dtype=np.int64)
+    for n in np.unique(frames).tolist():
+        inst = np.asarray(mask_maps[n]).ravel().astype(np.int64, copy=False)
+        sem = np.asarray(semantic_maps[n]).ravel().astype(np.int64, copy=False)
+        if inst.shape != sem.shape:
+            raise ValueError(f"view {n}: mask map and semantic map differ in shape")
+        _check_ids(sem, num_classes - 1, "semantic", n)
+        keep = inst > 0
+        if ignore_class is not None:
+            keep &= sem != ignore_class
+        upper = max(int(inst.max(initial=0)), int(mask_ids[frames == n].max(initial=0)))
+        overlap = np.bincount(inst[keep] * num_classes + sem[keep], minlength=(upper + 1) * num_classes)
+        overlap = overlap.reshape(upper + 1, num_classes)
+        rows = np.flatnonzero(frames == n)
+        counts = overlap[mask_ids[rows]]
+        out[rows] = np.where(counts.any(axis=1), counts.argmax(axis=1), 0)
+    return out
+
+
 def instance_classes(votes: np.ndarray) -> np.ndarray:
     """Majority class of each instance, shape (K+1,) int64; ties → smaller class ID; no votes → 0."""
     votes = np.asarray(votes)

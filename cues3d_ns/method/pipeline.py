@@ -29,7 +29,7 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_within_groups
+from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_same_class, rejoin_within_groups
 from cues3d_ns.core.grouping_metrics import grouping_scores, unlabelled_as_singletons
 from cues3d_ns.core.mask_extraction import (
     MaskSet,
@@ -44,7 +44,7 @@ from cues3d_ns.core.mask_extraction import (
     usable_depth,
 )
 from cues3d_ns.core.palette import colorize_ids
-from cues3d_ns.core.semantics import VoteRule
+from cues3d_ns.core.semantics import VoteRule, mask_classes, stuff_class_ids
 from cues3d_ns.data import input_checks
 from cues3d_ns.io import layout, safe_io
 from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
@@ -57,6 +57,7 @@ from cues3d_ns.method.datamanager import (
 )
 from cues3d_ns.method.model import Cues3DModel, Cues3DModelConfig
 from cues3d_ns.method.state import PHASE_CROSS_ENTROPY, PHASE_HUNGARIAN, LabelStore, RngState
+from cues3d_ns.method.voting import read_semantic_maps, save_vote_result, vote_semantics
 
 PHASE2_VIEWS_FILE = "phase2_views.png"
 """Run-folder image of a few training views: rendered RGB | rendered IDs M̂ | corrected IDs M̃."""
@@ -87,6 +88,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the tree's half-overlap rule (and rejoin-min-matches) until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
     rejoin_min_matches: float = float("inf")
     """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
+    rejoin_same_class: Literal["off", "stuff", "all"] = "off"
+    """Last, compare the instances of one semantic class across rendered groups with the rejoin pass's half-overlap rule (each instance's class: the majority of its masks' classes in the scene's 2D semantic maps; needs semantics/ + classes.txt): joins a surface the instance field split over two slots. 'stuff': wall, floor and ceiling only; 'all': every class, which also joined look-alike things (beyond the paper)."""
     min_views_per_instance: int = 2
     """An instance seen in fewer distinct training views (masks without a usable 3D point: none) has no multi-view evidence: unsupported-instances says what becomes of it (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
     unsupported_instances: Literal["join", "drop"] = "drop"
@@ -286,8 +289,15 @@ class Cues3DPipeline(VanillaPipeline):
             safe_io.write_image(Path(out) / PHASE2_VIEWS_FILE, cv2.cvtColor(grid, cv2.COLOR_RGB2BGR),
                                 what="phase-2 preview")
 
-    def disambiguate_masks(self, masks: MaskSet) -> np.ndarray:
-        """Global instance ID per mask (or the rendered group ID itself for the ablation)."""
+    def disambiguate_masks(self, masks: MaskSet, mask_classes: Optional[Tuple[np.ndarray, Optional[List[int]]]] = None
+                           ) -> np.ndarray:
+        """Global instance ID per mask (or the rendered group ID itself for the ablation).
+
+        Args:
+            masks: the 3D masks.
+            mask_classes: per mask semantic class and the classes to compare (``mask_semantic_classes``), for
+                rejoin-same-class; None = off.
+        """
         if self.config.skip_disambiguation:
             return np.asarray(masks.group_ids, dtype=np.int64)
         scale = self.threshold_scale()
@@ -296,9 +306,26 @@ class Cues3DPipeline(VanillaPipeline):
         ids = disambiguate(masks.points, groups, **units, min_matches=self.config.min_matches)
         if self.config.rejoin_within_groups:  # its own count rule: see rejoin_min_matches
             ids = rejoin_within_groups(masks.points, groups, ids, **units, min_matches=self.config.rejoin_min_matches)
-        return absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
-                                  min_views=self.config.min_views_per_instance,
-                                  unsupported=self.config.unsupported_instances)
+        ids = absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
+                                 min_views=self.config.min_views_per_instance,
+                                 unsupported=self.config.unsupported_instances)
+        if mask_classes is not None:  # after min-views: an instance it dropped has no label to give
+            per_mask, compared = mask_classes
+            ids = rejoin_same_class(masks.points, ids, per_mask, **units, min_matches=self.config.rejoin_min_matches,
+                                    classes=compared)
+        return ids
+
+    def mask_semantic_classes(self, masks: MaskSet, mask_maps: List[np.ndarray], which: str = "all"
+                              ) -> Optional[Tuple[np.ndarray, Optional[List[int]]]]:
+        """Each mask's majority class in the scene's 2D semantic maps and the classes rejoin-same-class compares
+        (``which``: 'stuff' or 'all'), or None without semantics/ + classes.txt."""
+        read = read_semantic_maps(self, shapes=[m.shape for m in mask_maps])
+        if read is None:
+            CONSOLE.print("[yellow]rejoin-same-class: no semantics/ + classes.txt in the scene; skipped.")
+            return None
+        semantic_maps, names = read
+        per_mask = mask_classes(mask_maps, semantic_maps, masks.frame, masks.mask_id, num_classes=len(names))
+        return per_mask, (stuff_class_ids(names) if which == "stuff" else None)
 
     @torch.no_grad()
     def run_phase2(self, step: int = 0, output_dir: Optional[Path] = None, apply: bool = True,
@@ -320,7 +347,10 @@ class Cues3DPipeline(VanillaPipeline):
         t0 = time.perf_counter()
         masks, previews = self.extract_masks(old_maps)
         t1 = time.perf_counter()
-        new_ids = self.disambiguate_masks(masks)
+        classes = None
+        if self.config.rejoin_same_class != "off" and not self.config.skip_disambiguation:
+            classes = self.mask_semantic_classes(masks, old_maps, self.config.rejoin_same_class)
+        new_ids = self.disambiguate_masks(masks, classes)
         t2 = time.perf_counter()
         new_maps, cstats = corrected_maps(old_maps, masks, new_ids, max_instances=self.model.config.num_instances - 1)
         stats = {
@@ -398,8 +428,6 @@ class Cues3DPipeline(VanillaPipeline):
 
     def after_training(self, run_dir: Path) -> None:
         """Multi-view semantic voting when the scene has 2D semantic maps (the trainer saves the checkpoint after)."""
-        from cues3d_ns.method.voting import save_vote_result, vote_semantics
-
         if self.phase != PHASE_CROSS_ENTROPY:
             return
         result = vote_semantics(self)

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence, Tuple
 
 from cues3d_ns.core import semantics
 from cues3d_ns.io import label_io, layout, safe_io
@@ -36,29 +36,15 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
         RuntimeError: the pipeline is not in phase 3.
         LabelDataError: a semantic map has a class index beyond the class list (or is unreadable / misaligned).
     """
-    dm = pipeline.datamanager
-    data = Path(dm.config.dataparser.data)
-    root = label_io.data_root(data)
-    filenames = dm.train_dataparser_outputs.image_filenames
-    if semantics_dir is not None:
-        paths = [Path(semantics_dir) / f"{Path(p).stem}.png" for p in filenames]
-    else:
-        paths = label_io.resolve_label_paths(data, filenames, label_io.SEMANTIC_KEY, label_io.SEMANTIC_DIR)
-    classes_file = Path(classes_file) if classes_file is not None else root / layout.CLASSES_FILE
-    if not any(p.is_file() for p in paths) or not classes_file.is_file():
-        return None
     if int(pipeline.labels.phase) != PHASE_CROSS_ENTROPY:
+        if read_semantic_maps(pipeline, semantics_dir, classes_file, check_only=True) is None:
+            return None
         raise RuntimeError("semantic voting needs the corrected instance maps of phase 3; train past the phase switch")
-    names = label_io.read_class_names(classes_file)
     instance_maps = pipeline.labels.all_maps()
-    semantic_maps = []
-    for path, m in zip(paths, instance_maps):
-        sem = label_io.fit_to_camera(label_io.read_label_map(path, "semantic map"), *m.shape, path, "semantic map")
-        if int(sem.max(initial=0)) >= len(names):
-            raise label_io.LabelDataError(
-                f"{path}: semantic map has class index {int(sem.max())} but {classes_file} lists only {len(names)} classes (0..{len(names) - 1})"
-            )
-        semantic_maps.append(sem)
+    read = read_semantic_maps(pipeline, semantics_dir, classes_file, shapes=[m.shape for m in instance_maps])
+    if read is None:
+        return None
+    semantic_maps, names = read
     num_slots = pipeline.model.config.num_instances
     if rule is None:
         rule = getattr(pipeline.config, "vote_rule", "overlap")
@@ -71,6 +57,48 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
     pipeline.model.semantics.set(inst_class, inst_score, names, colors, stuff)
     return {"votes": votes, "instance_class": inst_class, "instance_score": inst_score, "class_names": names,
             "stuff_ids": list(stuff), "rule": rule}
+
+
+def read_semantic_maps(pipeline, semantics_dir: Optional[Path] = None, classes_file: Optional[Path] = None,
+                       shapes: Optional[Sequence[Tuple[int, int]]] = None, check_only: bool = False):
+    """The training views' 2D semantic maps and the class list, or None when the scene has no maps or no list.
+
+    Args:
+        pipeline: a ``Cues3DPipeline`` (its datamanager names the scene and the training images).
+        semantics_dir: folder of ``<stem>.png`` semantic maps (default: per frame ``semantic_file_path`` or
+            ``semantics/<stem>.png``).
+        classes_file: the class list (default: the scene's ``classes.txt``).
+        shapes: per training view, the (H, W) each map is fitted to (the instance maps' shapes).
+        check_only: only say whether there is something to read (returns True or None).
+
+    Returns:
+        ``(maps, class_names)``, or None.
+
+    Raises:
+        LabelDataError: a semantic map has a class index beyond the class list (or is unreadable / misaligned).
+    """
+    dm = pipeline.datamanager
+    data = Path(dm.config.dataparser.data)
+    filenames = dm.train_dataparser_outputs.image_filenames
+    if semantics_dir is not None:
+        paths = [Path(semantics_dir) / f"{Path(p).stem}.png" for p in filenames]
+    else:
+        paths = label_io.resolve_label_paths(data, filenames, label_io.SEMANTIC_KEY, label_io.SEMANTIC_DIR)
+    classes_file = Path(classes_file) if classes_file is not None else label_io.data_root(data) / layout.CLASSES_FILE
+    if not any(p.is_file() for p in paths) or not classes_file.is_file():
+        return None
+    if check_only:
+        return True
+    names = label_io.read_class_names(classes_file)
+    maps = []
+    for path, shape in zip(paths, shapes):
+        sem = label_io.fit_to_camera(label_io.read_label_map(path, "semantic map"), *shape, path, "semantic map")
+        if int(sem.max(initial=0)) >= len(names):
+            raise label_io.LabelDataError(
+                f"{path}: semantic map has class index {int(sem.max())} but {classes_file} lists only {len(names)} classes (0..{len(names) - 1})"
+            )
+        maps.append(sem)
+    return maps, names
 
 
 def save_vote_result(run_dir: Path, result: Dict) -> Path:

@@ -9,6 +9,7 @@ from cues3d_ns.core.disambiguation import (
     absorb_unsupported,
     disambiguate,
     disambiguate_group,
+    rejoin_same_class,
     rejoin_within_groups,
     voxel_downsample,
 )
@@ -432,6 +433,32 @@ def test_rejoin_keeps_large_touching_instances_apart_by_default():
     wall = [wall_view(rng, 0.0, 1.0, density=600), wall_view(rng, 0.4, 1.6, density=600)]
     np.testing.assert_array_equal(rejoin_within_groups(wall, np.zeros(2, np.int64), np.array([1, 2]), V, TAU_D),
                                   [1, 1])
+
+
+def test_rejoin_same_class_joins_an_object_split_over_two_rendered_groups():
+    """The floor in two rendered groups (two instances whose clouds overlap by more than half of the smaller) joins
+    when both halves vote for one class; a flat thing lying on it (every voxel within tau_d of the floor) stays
+    apart because it votes for another class -- with the floor's class it would join, which is why the pass needs
+    the class. A far floor-class object, a mask without an ID and an instance without a class join nothing."""
+    rng = np.random.default_rng(7)
+    half_a, half_b = wall_view(rng, 0.0, 1.0, density=600), wall_view(rng, 0.4, 1.6, density=600)
+    toy = wall_view(rng, 0.2, 0.35, density=3000) + [0, 0, 0.02]
+    far = wall_view(rng, 5.0, 6.0, density=600)
+    points = [half_a, half_b, toy, far, half_a + [0.01, 0, 0], half_b[::2], half_b[1::2]]
+    ids = np.array([1, 2, 3, 4, 0, 5, 2])
+    classes = np.array([3, 3, 5, 3, 3, 0, 5])  # the second half's last mask mis-classified: a 3-5 tie, to the smaller
+    np.testing.assert_array_equal(rejoin_same_class(points, ids, classes, V, TAU_D), [1, 1, 2, 3, 0, 4, 1])
+    np.testing.assert_array_equal(rejoin_same_class(points, ids, np.where(classes == 5, 3, classes), V, TAU_D),
+                                  [1, 1, 1, 2, 0, 3, 1])
+    # Nothing of one class overlaps: IDs are only renumbered, 0 kept.
+    np.testing.assert_array_equal(rejoin_same_class(points, ids, np.arange(1, 8), V, TAU_D), [1, 2, 3, 4, 0, 5, 2])
+    # Only the listed classes are compared (the pipeline's 'stuff'): class 3 listed joins the halves, 5 does not.
+    np.testing.assert_array_equal(rejoin_same_class(points, ids, np.where(classes == 5, 3, classes), V, TAU_D,
+                                                    classes=[1, 3]), [1, 1, 1, 2, 0, 3, 1])
+    np.testing.assert_array_equal(rejoin_same_class(points, ids, classes, V, TAU_D, classes=[5]),
+                                  [1, 2, 3, 4, 0, 5, 2])
+    with pytest.raises(ValueError, match="mask classes"):
+        rejoin_same_class(points, ids, classes[:3], V, TAU_D)
 
 
 def test_absorb_unsupported_single_view_instances():

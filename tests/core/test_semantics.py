@@ -14,6 +14,7 @@ from cues3d_ns.core.semantics import (
     colorize_semantic,
     instance_class_confidence,
     instance_classes,
+    mask_classes,
     panoptic_map,
     panoptic_segment_ids,
     semantic_map,
@@ -61,6 +62,21 @@ def test_majority_over_views_with_one_vote_per_view():
     cls = instance_classes(V)
     assert cls.tolist() == [0, CHAIR, TABLE]
     np.testing.assert_allclose(instance_class_confidence(V), [0.0, 2 / 3, 1.0], rtol=1e-6)
+
+
+def test_mask_classes_majority_in_the_masks_own_view():
+    """Each mask takes the class it overlaps most in its own view; class-0 pixels do not count; ties -> smaller."""
+    m0 = np.array([[1, 1, 1, 2], [1, 0, 2, 2]])
+    s0 = np.array([[4, 4, 2, 0], [0, 1, 0, 0]])
+    m1 = np.array([[1, 1, 3, 3], [1, 1, 3, 3]])
+    s1 = np.array([[2, 2, 1, 1], [3, 3, 2, 2]])
+    # view 0: mask 1 -> {4: 2, 2: 1} (its class-0 pixel ignored) = 4; mask 2 only over class 0 -> 0.
+    # view 1: mask 1 -> {2: 2, 3: 2} tie = 2; mask 3 -> {1: 2, 2: 2} tie = 1.
+    got = mask_classes([m0, m1], [s0, s1], frames=[0, 0, 1, 1], mask_ids=[1, 2, 1, 3], num_classes=5)
+    np.testing.assert_array_equal(got, [4, 0, 2, 1])
+    np.testing.assert_array_equal(mask_classes([m0], [s0], [0], [2], num_classes=5, ignore_class=None), [0])
+    with pytest.raises(ValueError, match="semantic"):
+        mask_classes([m0], [s0], [0], [1], num_classes=4)
 
 
 def test_class_zero_pixels_are_ignored():

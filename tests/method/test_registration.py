@@ -193,3 +193,58 @@ def test_unsupported_instances_reach_phase_2(monkeypatch):
     np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 0])
     config.unsupported_instances = "join"
     np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 1])
+
+
+def test_rejoin_same_class_reaches_phase_2():
+    """With mask classes (what --pipeline.rejoin-same-class computes from the scene's semantic maps) two instances
+    of different rendered groups that overlap and vote for one class become one; without, the groups stay apart;
+    with a class list ('stuff') only instances of those classes are compared."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from cues3d_ns.core.mask_extraction import MaskSet
+    from cues3d_ns.method import pipeline as pl
+
+    config = pl.Cues3DPipelineConfig()
+    assert config.rejoin_same_class == "off"
+    floor = np.stack(np.meshgrid(np.linspace(0, 1, 20), np.linspace(0, 1, 20), [0.0]), -1).reshape(-1, 3)
+    masks = MaskSet(points=[floor.astype(np.float32), floor.astype(np.float32), (floor + [0.02, 0, 0]).astype(np.float32),
+                            (floor + [0.01, 0, 0]).astype(np.float32)],
+                    group_ids=[1, 1, 2, 2], frame=[0, 1, 2, 3], mask_id=[1, 1, 1, 1], area=[400] * 4)
+    fake = SimpleNamespace(config=config, threshold_scale=lambda: 1.0)
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 2, 2])
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, (np.array([2, 2, 2, 2]), None)),
+                                  [1, 1, 1, 1])
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, (np.array([2, 2, 3, 3]), None)),
+                                  [1, 1, 2, 2])
+    # 'stuff' passes the stuff classes: class 2 is compared only when it is one of them
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, (np.array([2, 2, 2, 2]), [1, 3])),
+                                  [1, 1, 2, 2])
+
+
+def test_mask_semantic_classes_reads_the_scenes_semantic_maps(tmp_path):
+    """Phase 2 reads semantics/<stem>.png and classes.txt as voting does; a scene without them skips the pass."""
+    from types import SimpleNamespace
+
+    import cv2
+    import numpy as np
+
+    from cues3d_ns.core.mask_extraction import MaskSet
+    from cues3d_ns.method import pipeline as pl
+
+    images = [tmp_path / "images" / "a.jpg", tmp_path / "images" / "b.jpg"]
+    fake = SimpleNamespace(datamanager=SimpleNamespace(config=SimpleNamespace(dataparser=SimpleNamespace(data=tmp_path)),
+                                                       train_dataparser_outputs=SimpleNamespace(image_filenames=images)))
+    maps = [np.array([[1, 1, 2, 2]] * 2, np.uint16), np.array([[0, 3, 3, 3]] * 2, np.uint16)]
+    masks = MaskSet(points=[np.zeros((1, 3), np.float32)] * 3, group_ids=[1, 1, 2], frame=[0, 0, 1], mask_id=[1, 2, 3],
+                    area=[4, 4, 6])
+    assert pl.Cues3DPipeline.mask_semantic_classes(fake, masks, maps) is None
+    (tmp_path / "semantics").mkdir()
+    cv2.imwrite(str(tmp_path / "semantics" / "a.png"), np.array([[2, 2, 1, 0]] * 2, np.uint8))
+    cv2.imwrite(str(tmp_path / "semantics" / "b.png"), np.array([[1, 2, 2, 0]] * 2, np.uint8))
+    (tmp_path / "classes.txt").write_text("unlabeled\nfloor\nchair\n")
+    per_mask, compared = pl.Cues3DPipeline.mask_semantic_classes(fake, masks, maps)
+    np.testing.assert_array_equal(per_mask, [2, 1, 2])
+    assert compared is None
+    assert pl.Cues3DPipeline.mask_semantic_classes(fake, masks, maps, "stuff")[1] == [1]  # floor
