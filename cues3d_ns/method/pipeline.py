@@ -88,8 +88,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the tree's half-overlap rule (and rejoin-min-matches) until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
     rejoin_min_matches: float = float("inf")
     """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
-    rejoin_same_class: Literal["off", "stuff", "all"] = "off"
-    """Last, compare the instances of one semantic class across rendered groups with the rejoin pass's half-overlap rule (each instance's class: the majority of its masks' classes in the scene's 2D semantic maps; needs semantics/ + classes.txt): joins a surface the instance field split over two slots. 'stuff': wall, floor and ceiling only; 'all': every class, which also joined look-alike things (beyond the paper)."""
+    rejoin_same_class: Literal["off", "stuff", "all"] = "stuff"
+    """Last, compare the instances of one semantic class across rendered groups with the rejoin pass's half-overlap rule (each instance's class: the majority of its masks' classes in the scene's 2D semantic maps; skipped without semantics/ + classes.txt): joins a surface the instance field split over two slots. 'stuff': wall, floor and ceiling only (grouping ARI +13.8 / +1.1 on two captures); 'all': every class, which also joined look-alike things; 'off': the passes before (beyond the paper; README Results)."""
     min_views_per_instance: int = 2
     """An instance seen in fewer distinct training views (masks without a usable 3D point: none) has no multi-view evidence: unsupported-instances says what becomes of it (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
     unsupported_instances: Literal["join", "drop"] = "drop"
@@ -321,7 +321,7 @@ class Cues3DPipeline(VanillaPipeline):
         (``which``: 'stuff' or 'all'), or None without semantics/ + classes.txt."""
         read = read_semantic_maps(self, shapes=[m.shape for m in mask_maps])
         if read is None:
-            CONSOLE.print("[yellow]rejoin-same-class: no semantics/ + classes.txt in the scene; skipped.")
+            CONSOLE.print("rejoin-same-class: the scene has no semantics/ + classes.txt; phase 2 skips that pass.")
             return None
         semantic_maps, names = read
         per_mask = mask_classes(mask_maps, semantic_maps, masks.frame, masks.mask_id, num_classes=len(names))

@@ -275,19 +275,23 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--phase2-pixel-stride",
                 "2", "--output", out])
     rows = json.loads(out.read_text())
-    assert len(rows) == 28 and {r["depth"] for r in rows} == {"rendered", "gt"}
+    assert len(rows) == 32 and {r["depth"] for r in rows} == {"rendered", "gt"}
     assert "10 views rendered once, phase-2 pixel stride 2;" in proc.stdout
     by = {(r["depth"], r["variant"]): r for r in rows}
     paper = by[("rendered", "paper: pairwise tree only")]
     passes = by[("rendered", "tree + rejoin + min-views 2")]
     assert passes["instances"] <= paper["instances"]  # both passes only ever join (same points)
-    assert ("rendered", "+ rejoin without tau_n") in by and ("rendered", "+ unsupported instances dropped (default)") in by
+    assert ("rendered", "+ rejoin without tau_n") in by and ("rendered", "+ unsupported instances dropped") in by
     assert ("gt", "+ dominant 3D clusters, rejoin with tau_n") in by
     assert ("rendered", "default, tree without tau_n") in by
+    # the last pass only ever joins (same points, same masks): never more instances than without it
+    for depth in ("rendered", "gt"):
+        for mode in ("stuff (default)", "all"):
+            assert by[(depth, f"+ rejoin same class: {mode}")]["instances"] <= by[(depth, "+ unsupported instances dropped")]["instances"]
     # keeping the masks the depth-gap test empties: exactly the masks of the opacity test alone keep points
     for depth in ("rendered", "gt"):
         kept = by[(depth, "default + depth gap <= 2 tau_d, emptied masks kept")]["masks"]
-        assert kept == by[(depth, "+ unsupported instances dropped (default)")]["masks"]
+        assert kept == by[(depth, "+ unsupported instances dropped")]["masks"]
         assert kept >= by[(depth, "default + depth gap <= 2 tau_d")]["masks"]
     # NaN: no mask kept a point under that variant (a 7-step run's depth is no surface yet)
     assert all(r["ari"] != r["ari"] or -1 <= r["ari"] <= 1 for r in rows)

@@ -207,7 +207,7 @@ def test_rejoin_same_class_reaches_phase_2():
     from cues3d_ns.method import pipeline as pl
 
     config = pl.Cues3DPipelineConfig()
-    assert config.rejoin_same_class == "off"
+    assert config.rejoin_same_class == "stuff"  # the default (measured in the README); what it compares is passed in
     floor = np.stack(np.meshgrid(np.linspace(0, 1, 20), np.linspace(0, 1, 20), [0.0]), -1).reshape(-1, 3)
     masks = MaskSet(points=[floor.astype(np.float32), floor.astype(np.float32), (floor + [0.02, 0, 0]).astype(np.float32),
                             (floor + [0.01, 0, 0]).astype(np.float32)],
