@@ -76,11 +76,11 @@ def main() -> None:
     parser.add_argument("--keep-freed-memory", choices=("auto", "on", "off"), default="auto",
                         help="glibc keeps freed memory (cues3d_ns/method/cpu_memory.py) for every row alike; auto = on for CPU, as cues3d runs do")
     args = parser.parse_args()
-    keep = args.keep_freed_memory == "on" or (args.keep_freed_memory == "auto" and args.device == "cpu")
-    if keep:  # before the Nerfacto rows too: a cues3d pipeline would switch it on process-wide at its first build
-        from cues3d_ns.method.cpu_memory import keep_freed_memory
+    from cues3d_ns.method import cpu_memory
 
-        print("keep_freed_memory:", keep_freed_memory())
+    keep = cpu_memory.wanted(args.keep_freed_memory, torch.device(args.device).type)
+    if keep:  # before the Nerfacto rows too: a cues3d pipeline would switch it on process-wide at its first build
+        print("keep_freed_memory:", cpu_memory.keep_freed_memory())
 
     from cues3d_ns.cli import train_config
     from cues3d_ns.data.synth import generate_scene

@@ -92,6 +92,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from cues3d_ns.core.semantics import instance_classes
+
 __all__ = [
     "DisambiguationStats",
     "absorb_unsupported",
@@ -899,18 +901,19 @@ def rejoin_same_class(
     votes = np.zeros((labs.shape[0], int(cls.max(initial=0)) + 1), dtype=np.int64)
     voting = cls[kept] > 0
     np.add.at(votes, (inverse[voting], cls[kept][voting]), 1)
-    inst_class = np.where(votes.any(axis=1), votes.argmax(axis=1), 0)
+    inst_class = instance_classes(votes)
     if classes is not None:
         inst_class = np.where(np.isin(inst_class, np.asarray(list(classes), dtype=np.int64)), inst_class, 0)
     # The partition the rejoin pass works in: the instance's class, or the instance alone when it has none.
     partition = np.where(inst_class > 0, inst_class, -1 - np.arange(labs.shape[0]))[inverse]
-    joined = rejoin_within_groups([points[i] for i in kept.tolist()], partition, ids[kept], voxel_size=voxel_size,
-                                  match_distance=match_distance, min_matches=min_matches)
-    out[kept] = joined
-    return _renumber_keeping_zero(out)
+    # Already 1..K in order of first appearance among the kept masks, which is their order among all masks.
+    out[kept] = rejoin_within_groups([points[i] for i in kept.tolist()], partition, ids[kept], voxel_size=voxel_size,
+                                     match_distance=match_distance, min_matches=min_matches)
+    return out
 
 
 def _renumber_keeping_zero(ids: np.ndarray) -> np.ndarray:
+    """IDs ``1..K`` in order of first appearance for the nonzero entries; 0 stays 0."""
     out = np.zeros_like(ids)
     kept = ids != 0
     out[kept] = _first_appearance_ids(ids[kept])

@@ -191,20 +191,13 @@ def mask_classes(
         raise ValueError(f"{frames.shape[0]} frames but {mask_ids.shape[0]} mask IDs")
     out = np.zeros(frames.shape[0], dtype=np.int64)
     for n in np.unique(frames).tolist():
-        inst = np.asarray(mask_maps[n]).ravel().astype(np.int64, copy=False)
-        sem = np.asarray(semantic_maps[n]).ravel().astype(np.int64, copy=False)
-        if inst.shape != sem.shape:
-            raise ValueError(f"view {n}: mask map and semantic map differ in shape")
-        _check_ids(sem, num_classes - 1, "semantic", n)
-        keep = inst > 0
-        if ignore_class is not None:
-            keep &= sem != ignore_class
-        upper = max(int(inst.max(initial=0)), int(mask_ids[frames == n].max(initial=0)))
-        overlap = np.bincount(inst[keep] * num_classes + sem[keep], minlength=(upper + 1) * num_classes)
-        overlap = overlap.reshape(upper + 1, num_classes)
         rows = np.flatnonzero(frames == n)
-        counts = overlap[mask_ids[rows]]
-        out[rows] = np.where(counts.any(axis=1), counts.argmax(axis=1), 0)
+        mask_map = np.asarray(mask_maps[n])
+        upper = max(int(mask_map.max(initial=0)), int(mask_ids[rows].max()))
+        voters, winners = view_votes(mask_map, semantic_maps[n], upper, num_classes, ignore_class, view=n)
+        lut = np.zeros(upper + 1, dtype=np.int64)  # a mask that casts no vote keeps class 0
+        lut[voters] = winners
+        out[rows] = lut[mask_ids[rows]]
     return out
 
 

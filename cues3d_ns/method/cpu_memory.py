@@ -36,6 +36,11 @@ _USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TO
 _state = {"done": None}
 
 
+def wanted(setting: str, device_type: str) -> bool:
+    """Whether ``--pipeline.keep-freed-memory`` (``auto`` / ``on`` / ``off``) asks for it on this device type."""
+    return setting == "on" or (setting == "auto" and device_type == "cpu")
+
+
 def keep_freed_memory() -> str:
     """Raise glibc's mmap and trim thresholds for this process, once; returns what was done (for the log).
 

@@ -48,7 +48,7 @@ from cues3d_ns.core.semantics import VoteRule, mask_classes, stuff_class_ids
 from cues3d_ns.data import input_checks
 from cues3d_ns.io import layout, safe_io
 from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
-from cues3d_ns.method.cpu_memory import keep_freed_memory
+from cues3d_ns.method import cpu_memory
 from cues3d_ns.method.datamanager import (
     INSTANCE_INDICES,
     INSTANCE_RAY_BUNDLE,
@@ -57,7 +57,7 @@ from cues3d_ns.method.datamanager import (
 )
 from cues3d_ns.method.model import Cues3DModel, Cues3DModelConfig
 from cues3d_ns.method.state import PHASE_CROSS_ENTROPY, PHASE_HUNGARIAN, LabelStore, RngState
-from cues3d_ns.method.voting import read_semantic_maps, save_vote_result, vote_semantics
+from cues3d_ns.method.voting import read_semantic_maps, save_vote_result, semantic_sources, vote_semantics
 
 PHASE2_VIEWS_FILE = "phase2_views.png"
 """Run-folder image of a few training views: rendered RGB | rendered IDs M̂ | corrected IDs M̃."""
@@ -143,8 +143,8 @@ class Cues3DPipeline(VanillaPipeline):
         if config.deterministic == "on" or (config.deterministic == "auto" and torch.device(device).type == "cpu"):
             # Process-wide, like torch's own switch; warn_only: an op without a deterministic kernel warns, not fails.
             torch.use_deterministic_algorithms(True, warn_only=True)
-        if config.keep_freed_memory == "on" or (config.keep_freed_memory == "auto" and torch.device(device).type == "cpu"):
-            keep_freed_memory()  # process-wide too; before the model allocates anything large
+        if cpu_memory.wanted(config.keep_freed_memory, torch.device(device).type):
+            cpu_memory.keep_freed_memory()  # process-wide too; before the model allocates anything large
         super().__init__(config, device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          grad_scaler=grad_scaler)
         self.labels = LabelStore()
@@ -319,11 +319,11 @@ class Cues3DPipeline(VanillaPipeline):
                               ) -> Optional[Tuple[np.ndarray, Optional[List[int]]]]:
         """Each mask's majority class in the scene's 2D semantic maps and the classes rejoin-same-class compares
         (``which``: 'stuff' or 'all'), or None without semantics/ + classes.txt."""
-        read = read_semantic_maps(self, shapes=[m.shape for m in mask_maps])
-        if read is None:
+        sources = semantic_sources(self)
+        if sources is None:
             CONSOLE.print("rejoin-same-class: the scene has no semantics/ + classes.txt; phase 2 skips that pass.")
             return None
-        semantic_maps, names = read
+        semantic_maps, names = read_semantic_maps(sources, [m.shape for m in mask_maps])
         per_mask = mask_classes(mask_maps, semantic_maps, masks.frame, masks.mask_id, num_classes=len(names))
         return per_mask, (stuff_class_ids(names) if which == "stuff" else None)
 

@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Dict, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
 
 from cues3d_ns.core import semantics
 from cues3d_ns.io import label_io, layout, safe_io
@@ -36,15 +38,13 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
         RuntimeError: the pipeline is not in phase 3.
         LabelDataError: a semantic map has a class index beyond the class list (or is unreadable / misaligned).
     """
+    sources = semantic_sources(pipeline, semantics_dir, classes_file)
+    if sources is None:
+        return None
     if int(pipeline.labels.phase) != PHASE_CROSS_ENTROPY:
-        if read_semantic_maps(pipeline, semantics_dir, classes_file, check_only=True) is None:
-            return None
         raise RuntimeError("semantic voting needs the corrected instance maps of phase 3; train past the phase switch")
     instance_maps = pipeline.labels.all_maps()
-    read = read_semantic_maps(pipeline, semantics_dir, classes_file, shapes=[m.shape for m in instance_maps])
-    if read is None:
-        return None
-    semantic_maps, names = read
+    semantic_maps, names = read_semantic_maps(sources, [m.shape for m in instance_maps])
     num_slots = pipeline.model.config.num_instances
     if rule is None:
         rule = getattr(pipeline.config, "vote_rule", "overlap")
@@ -59,23 +59,18 @@ def vote_semantics(pipeline, semantics_dir: Optional[Path] = None, classes_file:
             "stuff_ids": list(stuff), "rule": rule}
 
 
-def read_semantic_maps(pipeline, semantics_dir: Optional[Path] = None, classes_file: Optional[Path] = None,
-                       shapes: Optional[Sequence[Tuple[int, int]]] = None, check_only: bool = False):
-    """The training views' 2D semantic maps and the class list, or None when the scene has no maps or no list.
+def semantic_sources(pipeline, semantics_dir: Optional[Path] = None, classes_file: Optional[Path] = None
+                     ) -> Optional[Tuple[List[Path], Path]]:
+    """Where the training views' 2D semantic maps and the class list are, or None when the scene has no maps or no list.
 
     Args:
         pipeline: a ``Cues3DPipeline`` (its datamanager names the scene and the training images).
         semantics_dir: folder of ``<stem>.png`` semantic maps (default: per frame ``semantic_file_path`` or
             ``semantics/<stem>.png``).
         classes_file: the class list (default: the scene's ``classes.txt``).
-        shapes: per training view, the (H, W) each map is fitted to (the instance maps' shapes).
-        check_only: only say whether there is something to read (returns True or None).
 
     Returns:
-        ``(maps, class_names)``, or None.
-
-    Raises:
-        LabelDataError: a semantic map has a class index beyond the class list (or is unreadable / misaligned).
+        ``(one map path per training view, the class list file)``, or None.
     """
     dm = pipeline.datamanager
     data = Path(dm.config.dataparser.data)
@@ -87,8 +82,24 @@ def read_semantic_maps(pipeline, semantics_dir: Optional[Path] = None, classes_f
     classes_file = Path(classes_file) if classes_file is not None else label_io.data_root(data) / layout.CLASSES_FILE
     if not any(p.is_file() for p in paths) or not classes_file.is_file():
         return None
-    if check_only:
-        return True
+    return paths, classes_file
+
+
+def read_semantic_maps(sources: Tuple[List[Path], Path], shapes: Sequence[Tuple[int, int]]
+                       ) -> Tuple[List[np.ndarray], List[str]]:
+    """The 2D semantic maps and class names of :func:`semantic_sources`, each map fitted to its view's shape.
+
+    Args:
+        sources: what :func:`semantic_sources` found.
+        shapes: per training view, the (H, W) each map is fitted to (the instance maps' shapes).
+
+    Returns:
+        ``(maps, class_names)``.
+
+    Raises:
+        LabelDataError: a semantic map has a class index beyond the class list (or is unreadable / misaligned).
+    """
+    paths, classes_file = sources
     names = label_io.read_class_names(classes_file)
     maps = []
     for path, shape in zip(paths, shapes):

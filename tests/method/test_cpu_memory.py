@@ -61,3 +61,11 @@ def test_real_glibc_accepts_both():
     if not sys.platform.startswith("linux"):
         pytest.skip("glibc only")
     assert cpu_memory._set_thresholds() == "kept"
+
+
+def test_wanted_follows_the_option_and_the_device():
+    """auto = on for CPU only; on / off whatever the device (the pipeline and iteration_time.py share this rule)."""
+    from cues3d_ns.method import cpu_memory
+
+    assert cpu_memory.wanted("auto", "cpu") and not cpu_memory.wanted("auto", "cuda")
+    assert cpu_memory.wanted("on", "cuda") and not cpu_memory.wanted("off", "cpu")
