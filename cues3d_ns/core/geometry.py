@@ -72,6 +72,51 @@ def visible_pixels(points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float,
     return idx[seen], vi[seen], ui[seen]
 
 
+class LabelVotes:
+    """Per point, how often each label was seen over pinhole views, and the summed confidence of those sightings.
+
+    The rendered 3D protocol's projection (``cues3d_ns.runs.render.project_labels``): each view votes, at the pixel
+    where a point is visible (:func:`visible_pixels`), for the label it shows there; label 0 casts no vote. A point
+    takes its majority label.
+
+    Args:
+        num_points: the number of points voted on.
+        num_labels: labels are 0..num_labels-1.
+
+    Raises:
+        MemoryError: points × labels exceed the vote table's limit (downsample the points first).
+    """
+
+    MAX_CELLS = 400_000_000
+
+    def __init__(self, num_points: int, num_labels: int) -> None:
+        if num_points * num_labels > self.MAX_CELLS:
+            raise MemoryError("too many points to vote on at once; downsample the point cloud first")
+        self.votes = np.zeros((num_points, num_labels), dtype=np.uint16)
+        self.confidence_sum = np.zeros((num_points, num_labels), dtype=np.float32)
+        self.views = np.zeros(num_points, dtype=np.int32)
+
+    def add_view(self, points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float, float, float, float],
+                 depth: np.ndarray, labels: np.ndarray, confidence: np.ndarray, tolerance: float) -> None:
+        """One view's votes: (H, W) ``depth`` (distance along the ray), ``labels`` and ``confidence`` maps."""
+        idx, vi, ui = visible_pixels(points, c2w, intrinsics, depth, tolerance)
+        lab = labels[vi, ui].astype(np.int64)
+        ok = lab > 0
+        np.add.at(self.votes, (idx[ok], lab[ok]), 1)
+        np.add.at(self.confidence_sum, (idx[ok], lab[ok]), confidence[vi, ui][ok])
+        self.views[idx[ok]] += 1  # a point projects to one pixel per view: no repeated index
+
+    def result(self) -> dict:
+        """Per point ``instance`` (majority label, 0 = no vote), ``confidence`` (mean confidence of its winning
+        label's votes) and ``views`` (how many views voted for it)."""
+        n = len(self.votes)
+        best = self.votes.argmax(1)
+        nvotes = self.votes[np.arange(n), best].astype(np.float32)
+        label = np.where(nvotes > 0, best, 0).astype(np.int32)
+        conf = np.where(nvotes > 0, self.confidence_sum[np.arange(n), best] / np.maximum(nvotes, 1), 0.0)
+        return {"instance": label, "confidence": conf.astype(np.float32), "views": self.views.copy()}
+
+
 def instance_scores(instance: np.ndarray, confidence: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """Per instance a confidence in [0, 1]: the mean rendered probability over its points (AP needs real scores)."""
     ids = np.unique(instance[instance > 0])

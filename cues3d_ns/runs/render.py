@@ -15,7 +15,7 @@ from typing import Dict, Iterator, List, Literal, Optional, Tuple
 import numpy as np
 import torch
 
-from cues3d_ns.core.geometry import visible_pixels, voxel_majority
+from cues3d_ns.core.geometry import LabelVotes, voxel_majority
 from cues3d_ns.io.progress import progress_bar
 
 
@@ -146,26 +146,18 @@ def project_labels(pipeline, points_model: np.ndarray, depth_tolerance_m: float 
         MemoryError: points × instance slots exceed the vote table's limit (downsample the points first).
     """
     tol = depth_tolerance_m * pipeline.scene_scale()
-    num = len(points_model)
-    u_max = pipeline.model.config.num_instances
-    votes = np.zeros((num, u_max), dtype=np.uint16) if num * u_max <= 400_000_000 else None
-    if votes is None:
-        raise MemoryError("too many points to vote on at once; downsample the point cloud first")
-    conf_sum = np.zeros((num, u_max), dtype=np.float32)
+    votes = LabelVotes(len(points_model), pipeline.model.config.num_instances)
     cameras = pipeline.datamanager.train_dataset.cameras
     for fr in render_frames(pipeline, "train", min_accumulation, description="Projecting onto points", cache=cache):
         cam = pipeline.model.refined_train_camera(cameras, fr.index)
-        intrinsics = tuple(float(v) for v in (cam.fx[0], cam.fy[0], cam.cx[0], cam.cy[0]))
-        idx, vi, ui = visible_pixels(points_model, cam.camera_to_worlds[0].cpu().numpy(), intrinsics, fr.depth, tol)
-        lab = fr.instance[vi, ui]
-        ok = lab > 0
-        np.add.at(votes, (idx[ok], lab[ok]), 1)
-        np.add.at(conf_sum, (idx[ok], lab[ok]), fr.confidence[vi, ui][ok])
-    best = votes.argmax(1)
-    nvotes = votes[np.arange(num), best].astype(np.float32)
-    label = np.where(nvotes > 0, best, 0).astype(np.int32)
-    conf = np.where(nvotes > 0, conf_sum[np.arange(num), best] / np.maximum(nvotes, 1), 0.0).astype(np.float32)
-    return {"instance": label, "confidence": conf, "views": (votes > 0).sum(1).astype(np.int32)}
+        votes.add_view(points_model, cam.camera_to_worlds[0].cpu().numpy(), camera_intrinsics(cam), fr.depth,
+                       fr.instance, fr.confidence, tol)
+    return votes.result()
+
+
+def camera_intrinsics(camera) -> Tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a one-camera nerfstudio ``Cameras``, in pixels."""
+    return tuple(float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy"))
 
 
 def training_images(pipeline):

@@ -265,6 +265,24 @@ def test_depth_error_benchmark_prints_its_table(trained):
     assert re.search(r"^\s+wall \|", proc.stdout, re.M)  # per-class lines (the room always shows a wall)
 
 
+def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
+    """The README's `python benchmarks/rendered_protocol.py --load-config RUN/config.yml --per-object` on the tiny
+    run: the four label/depth rows in order, AP <= AP50 <= AP25, and a per-object table."""
+    run_dir, _ = trained
+    script = Path(__file__).parents[2] / "benchmarks" / "rendered_protocol.py"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--per-object"])
+    rows = [[c.strip() for c in line.split("|")] for line in proc.stdout.splitlines()
+            if re.match(r"\s*(run|GT) \|\s*(rendered|GT) \|", line)]
+    assert [r[:2] for r in rows] == [["run", "rendered"], ["run", "GT"], ["GT", "rendered"], ["GT", "GT"]]
+    for r in rows:
+        ap, ap50, ap25 = (float(x) for x in r[4:7])
+        assert 0.0 <= ap <= ap50 <= ap25 <= 100.0
+        assert 0.0 <= float(r[2].rstrip("%")) <= 100.0
+    header = next(line for line in proc.stdout.splitlines() if line.strip().startswith("GT thing |"))
+    objects = proc.stdout.split(header, 1)[1].strip().splitlines()
+    assert objects and all(len(line.split("|")) == 6 for line in objects)
+
+
 def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained, tmp_path):
     """The README's `python benchmarks/phase2_variants.py --load-config RUN/config.yml --gt-depth` on the tiny run:
     one row per variant and depth source, the paper row without the passes, and nothing written into the run."""

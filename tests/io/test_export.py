@@ -5,7 +5,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cues3d_ns.core.geometry import instance_scores, to_input_frame, to_model_frame, visible_pixels, voxel_majority
+from cues3d_ns.core.geometry import (
+    LabelVotes,
+    instance_scores,
+    to_input_frame,
+    to_model_frame,
+    visible_pixels,
+    voxel_majority,
+)
 from cues3d_ns.io import export as ex
 from cues3d_ns.io.ply import read_ply
 
@@ -77,6 +84,26 @@ def test_projection_respects_occlusion():
                     [100.0, 0.0, -1.0]])  # outside the image
     idx, rows, cols = visible_pixels(pts, c2w, (5.0, 5.0, 2.5, 2.5), depth, tolerance=0.05)
     assert idx.tolist() == [0] and rows.tolist() == [2] and cols.tolist() == [2]
+
+
+def test_label_votes_take_the_majority_of_the_views_that_see_a_point():
+    # Camera at the origin looking along -z, 5x5 image, f = 5: point 0 on the centre ray 2 m away, point 1 on the
+    # next pixel's ray, point 2 behind point 0's surface (occluded in every view).
+    c2w = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)
+    k = (5.0, 5.0, 2.5, 2.5)
+    pts = np.array([[0.0, 0.0, -2.0], [0.4, 0.0, -2.0], [0.0, 0.0, -3.0]])
+    depth = np.full((5, 5), 2.0)
+    depth[2, 3] = np.linalg.norm(pts[1])  # distance along the ray, not z
+    votes = LabelVotes(len(pts), 8)
+    for centre, right, conf in ((3, 5, 0.8), (3, 0, 0.6), (7, 5, 0.2)):
+        labels = np.zeros((5, 5), np.int64)
+        labels[2, 2], labels[2, 3] = centre, right
+        votes.add_view(pts, c2w, k, depth, labels, np.full((5, 5), conf, np.float32), tolerance=0.05)
+    res = votes.result()
+    # point 0: label 3 twice (0.8, 0.6) against 7 once; point 1: 5 twice, label 0 casts no vote; point 2: unseen
+    assert res["instance"].tolist() == [3, 5, 0]
+    assert np.allclose(res["confidence"], [0.7, 0.5, 0.0])
+    assert res["views"].tolist() == [3, 2, 0]
 
 
 def test_voxel_majority_and_instance_scores():
