@@ -2,9 +2,9 @@
 
     python benchmarks/iteration_time.py [--scene DIR] [--steps 30] [--warmup 5] [--device cpu] [--keep-freed-memory off]
 
-Builds each trainer in this process on the same generated scene (``cues3d synth`` at 160x120 unless --scene is
-given), runs ``Trainer.train_iteration`` (forward + backward + optimizer step; no eval, no logging) and prints a
-table. The Nerfacto baseline uses cues3d-tiny's exact Nerfacto settings (rays, samples, hash grids) and the same
+Builds the four trainers in this process on the same generated scene (``cues3d synth`` at 160x120 unless --scene
+is given), runs ``Trainer.train_iteration`` (forward + backward + optimizer step; no eval, no logging) of each in
+turn, step by step, and prints a table. The Nerfacto baseline uses cues3d-tiny's exact Nerfacto settings (rays, samples, hash grids) and the same
 VanillaDataManager, so the difference is the instance head and its loss. Also times phase-2 rendering per view.
 Every row runs under the same allocator setting (``--keep-freed-memory``; on CPU cues3d runs keep freed memory).
 """
@@ -45,8 +45,8 @@ def _nerfacto_like(config):
     return config
 
 
-def _time_trainer(config, steps: int, warmup: int, phase: int | None = None,
-                  fast_ops: bool = False) -> list[float]:
+def _build_trainer(config, phase: int | None = None, fast_ops: bool = False):
+    """A set-up nerfstudio Trainer (``phase``: the cues3d phase to time; ``fast_ops``: Nerfacto with cues3d's ops)."""
     # Nerfacto would download AlexNet for LPIPS at construction; the benchmark never evaluates.
     no_lpips = mock.patch("torchmetrics.image.lpip.LearnedPerceptualImagePatchSimilarity", lambda **_: None)
     # fast_ops: build Nerfacto with cues3d's (same-valued, faster) contraction and hash encoding, as Cues3DModel does
@@ -57,13 +57,25 @@ def _time_trainer(config, steps: int, warmup: int, phase: int | None = None,
         trainer.setup()
     if phase is not None:
         trainer.pipeline.labels.phase.fill_(phase)
-    times = []
+    return trainer
+
+
+def _interleaved_times(trainers: list, steps: int, warmup: int) -> list[list[float]]:
+    """Seconds per ``train_iteration`` of each trainer, the trainers taking turns step by step.
+
+    Round-robin, with the first trainer rotating each round, so that a machine whose speed drifts during the run
+    (shared cores, CPU credits, thermal limits) slows every row alike instead of the rows timed last.
+    """
+    times: list[list[float]] = [[] for _ in trainers]
     for step in range(warmup + steps):
-        t0 = time.perf_counter()
-        trainer.pipeline.train()
-        trainer.train_iteration(step)
-        times.append(time.perf_counter() - t0)
-    return times[warmup:], trainer
+        for k in range(len(trainers)):
+            i = (k + step) % len(trainers)
+            t0 = time.perf_counter()
+            trainers[i].pipeline.train()
+            trainers[i].train_iteration(step)
+            if step >= warmup:
+                times[i].append(time.perf_counter() - t0)
+    return times
 
 
 def main() -> None:
@@ -96,15 +108,13 @@ def main() -> None:
         config.pipeline.keep_freed_memory = "on" if keep else "off"
         return config
 
-    rows = []
-    t_base, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup)
-    rows.append(("nerfacto, cues3d-tiny sampling", t_base))
-    t_fast, _ = _time_trainer(_nerfacto_like(tiny()), args.steps, args.warmup, fast_ops=True)
-    rows.append(("  the same, cues3d's contraction + hash", t_fast))
-    t_p1, trainer = _time_trainer(tiny(), args.steps, args.warmup, phase=1)
-    rows.append(("cues3d-tiny phase 1 (Hungarian)", t_p1))
-    t_p3, _ = _time_trainer(tiny(), args.steps, args.warmup, phase=3)
-    rows.append(("cues3d-tiny phase 3 (cross-entropy)", t_p3))
+    names = ["nerfacto, cues3d-tiny sampling", "  the same, cues3d's contraction + hash",
+             "cues3d-tiny phase 1 (Hungarian)", "cues3d-tiny phase 3 (cross-entropy)"]
+    trainers = [_build_trainer(_nerfacto_like(tiny())), _build_trainer(_nerfacto_like(tiny()), fast_ops=True),
+                _build_trainer(tiny(), phase=1), _build_trainer(tiny(), phase=3)]
+    rows = list(zip(names, _interleaved_times(trainers, args.steps, args.warmup)))
+    t_base, t_fast = rows[0][1], rows[1][1]
+    trainer = trainers[2]
 
     base, fast = statistics.median(t_base), statistics.median(t_fast)
     print(f"\ndevice={args.device} threads={torch.get_num_threads()} steps={args.steps} (after {args.warmup} warm-up) "
