@@ -139,18 +139,27 @@ def corrected_maps(
     masks: MaskSet,
     new_ids: np.ndarray,
     max_instances: int,
+    numbering: str = "area",
 ) -> Tuple[List[np.ndarray], dict]:
-    """Rewrite the per-image maps into M̃ with globally unique IDs 1..K, K <= ``max_instances``.
+    """Rewrite the per-image maps into M̃ with globally unique IDs in 1..``max_instances``.
 
-    Instances are numbered by decreasing total pixel area over all views (ties by ID), and only the ``max_instances``
-    largest are kept (the others' pixels become 0, i.e. unlabeled), because the field has only U - 1 non-empty slots.
-    Masks that were not in ``masks`` (no valid pixel) and masks whose new ID is 0 also become 0.
+    Only the ``max_instances`` largest instances (total pixel area over all views, ties by ID) are kept (the others'
+    pixels become 0, i.e. unlabeled), because the field has only U - 1 non-empty slots. Masks that were not in
+    ``masks`` (no valid pixel) and masks whose new ID is 0 also become 0. The kept instances are numbered
+
+    - ``area``: 1..K by decreasing area;
+    - ``rendered``: each by the instance-field slot its masks rendered (``masks.group_ids``, M̂) where it can: one
+      instance per slot, chosen by a linear assignment that maximises the pixel area whose ID stays what the field
+      renders; an instance left without one of its slots (a rendered group split in two, or an ID already taken)
+      gets the lowest free ID, larger instances first. The partition is the same as with ``area``; phase 3 then
+      starts from a field that already renders most of M̃, instead of one whose every ID changed meaning.
 
     Args:
         mask_maps: per training view, the (H, W) int mask label map (0 = no mask).
         masks: the masks that have 3D points, with frame, mask ID and pixel area.
         new_ids: (len(masks),) the ID of each mask after disambiguation; masks with equal IDs are one instance.
-        max_instances: the most instances kept.
+        max_instances: the most instances kept, and the largest ID given.
+        numbering: ``area`` or ``rendered`` (above).
 
     Returns:
         The corrected int16 maps, one per view, and a stats dict with ``instances`` (kept), ``instances_before_cap``,
@@ -167,6 +176,10 @@ def corrected_maps(
     global_ids = np.zeros(len(new_ids), dtype=np.int64)
     global_ids[labelled] = rank[inverse]
     global_ids[global_ids > max_instances] = 0
+    if numbering == "rendered":
+        global_ids = rendered_slot_ids(global_ids, np.asarray(masks.group_ids, dtype=np.int64), areas, max_instances)
+    elif numbering != "area":
+        raise ValueError(f"numbering must be 'area' or 'rendered', got {numbering!r}")
 
     lut_by_frame = {}
     for frame, mask_id, gid in zip(masks.frame, masks.mask_id, global_ids.tolist()):
@@ -184,6 +197,36 @@ def corrected_maps(
         "masks_unlabelled": int(np.count_nonzero(~labelled)),
     }
     return out, stats
+
+
+def rendered_slot_ids(ranked: np.ndarray, slots: np.ndarray, areas: np.ndarray, max_id: int) -> np.ndarray:
+    """Renumber instances 1..K (``ranked``, per mask; 0 = none) so that each keeps a rendered slot where it can.
+
+    Args:
+        ranked: (M,) per mask its instance, numbered 1..K by decreasing area (0: no instance).
+        slots: (M,) per mask the slot it rendered in (M̂; <= 0 or > ``max_id``: none).
+        areas: (M,) pixel area of each mask.
+        max_id: the largest ID to give (K <= max_id).
+
+    Returns:
+        (M,) the new ID of each mask: per instance a distinct ID in 1..max_id (0 stays 0).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    k = int(ranked.max(initial=0))
+    if k == 0:
+        return ranked.copy()
+    ok = (ranked > 0) & (slots > 0) & (slots <= max_id)
+    overlap = np.zeros((k, max_id), dtype=np.float64)
+    np.add.at(overlap, (ranked[ok] - 1, slots[ok] - 1), areas[ok])
+    rows, cols = linear_sum_assignment(overlap, maximize=True)
+    new_id = np.zeros(k + 1, dtype=np.int64)
+    kept = overlap[rows, cols] > 0  # an assignment to a slot none of its masks rendered keeps nothing
+    new_id[rows[kept] + 1] = cols[kept] + 1
+    free = np.setdiff1d(np.arange(1, max_id + 1), new_id[1:])
+    rest = np.flatnonzero(new_id[1:] == 0) + 1  # in rank order: larger instances take the lower free IDs
+    new_id[rest] = free[: len(rest)]
+    return new_id[ranked]
 
 
 # ---------------------------------------------------------------------------------------------- pixel filters

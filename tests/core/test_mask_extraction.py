@@ -108,6 +108,29 @@ def test_corrected_maps_leave_masks_of_id_zero_unlabelled_and_uncounted():
     assert out[0].tolist() == [[1, 2, 0, 0]]
     assert stats == {"instances": 2, "instances_before_cap": 2, "instances_dropped": 0, "masks_unlabelled": 1}
 
+def test_rendered_numbering_keeps_each_instance_in_the_slot_it_rendered_where_it_can():
+    # frame 0: masks 1..4; frame 1: masks 1..2. Rendered slots (M̂): 1, 7 and 9.
+    maps = [np.array([[1, 1, 1, 1, 2, 2, 3, 4]], np.int16), np.array([[1, 1, 2, 2, 2, 0, 0, 0]], np.int16)]
+    ms = MaskSet(points=[np.zeros((1, 3), np.float32)] * 6, group_ids=[7, 7, 9, 9, 1, 7],
+                 frame=[0, 0, 0, 0, 1, 1], mask_id=[1, 2, 3, 4, 1, 2], area=[4, 2, 1, 1, 2, 3])
+    # A = (0,1)+(0,2)+(1,2): all slot 7, 9 px. B = (0,3)+(1,1): slots 9 and 1. C = (0,4): slot 9, split from B's.
+    new_ids = np.array([5, 5, 6, 8, 6, 5])
+    by_area, stats_area = corrected_maps(maps, ms, new_ids, max_instances=10)
+    out, stats = corrected_maps(maps, ms, new_ids, max_instances=10, numbering="rendered")
+    assert stats == stats_area
+    # A keeps 7; B takes 1 (2 px) rather than 9 (1 px) because C can only keep 9: the assignment keeps 12 of 15 px
+    assert out[0].tolist() == [[7, 7, 7, 7, 7, 7, 1, 9]] and out[1].tolist() == [[1, 1, 7, 7, 7, 0, 0, 0]]
+    # the same partition as the area numbering, only other IDs
+    pairs = {(a, b) for m, n in zip(by_area, out) for a, b in zip(m.ravel().tolist(), n.ravel().tolist())}
+    assert len(pairs) == len({a for a, _ in pairs}) == len({b for _, b in pairs})
+    # a split group: both halves rendered slot 3; the larger keeps it, the other takes the lowest free ID
+    ms2 = MaskSet(points=[np.zeros((1, 3), np.float32)] * 2, group_ids=[3, 3], frame=[0, 0], mask_id=[1, 2],
+                  area=[1, 3])
+    out2, _ = corrected_maps([np.array([[1, 2, 2, 2]], np.int16)], ms2, np.array([4, 9]), max_instances=5,
+                             numbering="rendered")
+    assert out2[0].tolist() == [[1, 3, 3, 3]]
+
+
 def test_mask_gt_objects_is_the_majority_gt_instance_or_minus_one():
     maps = [np.array([[1, 1, 2, 2]]), np.array([[1, 1, 1, 0]])]
     gt = [np.array([[4, 4, 0, 0]]), np.array([[0, 6, 6, 6]])]
