@@ -91,7 +91,7 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     rejoin_same_class: Literal["off", "stuff", "all"] = "stuff"
     """Last, compare the instances of one semantic class across rendered groups with the rejoin pass's half-overlap rule (each instance's class: the majority of its masks' classes in the scene's 2D semantic maps; skipped without semantics/ + classes.txt): joins a surface the instance field split over two slots. 'stuff': wall, floor and ceiling only (grouping ARI +13.8 / +1.1 on two captures); 'all': every class, which also joined look-alike things; 'off': the passes before (beyond the paper; README Results)."""
     instance_numbering: Literal["area", "rendered"] = "area"
-    """How M̃'s instances are numbered: 'rendered' = each keeps the instance-field slot its masks rendered in phase 1 where it can (one linear assignment on pixel area), so phase 3 starts from a field that already renders most of M̃; 'area' = 1..K by decreasing area. The same instances either way."""
+    """How M̃'s instances are numbered: 'rendered' = each keeps the instance-field slot its masks rendered in phase 1 where it can (one linear assignment on pixel area), so phase 3 starts from a field that already renders most of M̃; 'area' = 1..K by decreasing area (the default: over three resumed pairs 'rendered' gained PQ^scene but lost rendered 3D AP, README Results). The same instances either way."""
     min_views_per_instance: int = 2
     """An instance seen in fewer distinct training views (masks without a usable 3D point: none) has no multi-view evidence: unsupported-instances says what becomes of it (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
     unsupported_instances: Literal["join", "drop"] = "drop"
