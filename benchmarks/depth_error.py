@@ -42,6 +42,8 @@ def main() -> None:
                         help="also one line per GT class of each view (needs <scene>/gt/semantic and gt/classes.json)")
     args = parser.parse_args()
 
+    from cues3d_ns.core.geometry import ray_length_per_z
+    from cues3d_ns.runs.render import camera_intrinsics
     from cues3d_ns.runs.session import load_pipeline
 
     config, pipeline, _ = load_pipeline(args.load_config, test_mode="test")
@@ -70,10 +72,7 @@ def main() -> None:
         with torch.no_grad():
             out = pipeline.model.get_outputs_for_camera(camera)
         h, w = gt.shape
-        fx, fy, cx, cy = (float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy"))
-        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        ray_per_z = np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
-        z = out["depth"][..., 0].cpu().numpy() * metres / ray_per_z
+        z = out["depth"][..., 0].cpu().numpy() * metres / ray_length_per_z(h, w, camera_intrinsics(camera))
         valid = gt > 0
         signed = (z - gt)[valid]
         err = np.abs(signed)

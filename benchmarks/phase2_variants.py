@@ -52,15 +52,16 @@ BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, depth_gap_k
 
 def gt_points(camera, scene: Path, stem: str, units_per_metre: float) -> np.ndarray:
     """(H, W, 3) points in the model frame from the GT z-depth (NaN where the GT has none)."""
+    from cues3d_ns.core.geometry import ray_length_per_z
+    from cues3d_ns.runs.render import camera_intrinsics
+
     z = cv2.imread(str(scene / "gt" / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
     if z is None:
         raise SystemExit(f"{scene / 'gt' / 'depth' / (stem + '.png')}: missing (--gt-depth needs GT depth maps)")
     z = z.astype(np.float64) / 1000.0
     rays = camera.generate_rays(camera_indices=0, keep_shape=True)
     h, w = z.shape
-    fx, fy, cx, cy = (float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy"))
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    ray_per_z = np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
+    ray_per_z = ray_length_per_z(h, w, camera_intrinsics(camera))
     p = rays.origins.numpy() + rays.directions.numpy() * (z * ray_per_z * units_per_metre)[..., None]
     p[z <= 0] = np.nan
     return p.astype(np.float32)

@@ -39,10 +39,16 @@ def main() -> None:
 
     import cv2
 
-    from cues3d_ns.core.geometry import LabelVotes, to_model_frame
+    from cues3d_ns.core.geometry import LabelVotes, ray_length_per_z, to_model_frame
     from cues3d_ns.io import label_io, layout
     from cues3d_ns.io.ply import read_ply
-    from cues3d_ns.runs.evaluate import depth_file, protocol_rows, read_depth, read_gt_classes, read_gt_instance_names
+    from cues3d_ns.runs.evaluate import (
+        depth_file,
+        protocol_rows,
+        read_depth,
+        read_gt_classes,
+        read_gt_instance_names,
+    )
     from cues3d_ns.runs.render import camera_intrinsics, dataparser_frame, render_frames
     from cues3d_ns.runs.session import load_pipeline
 
@@ -70,11 +76,9 @@ def main() -> None:
         if z.shape != (h, w):
             z = cv2.resize(z, (w, h), interpolation=cv2.INTER_NEAREST)
         cam = pipeline.model.refined_train_camera(cameras, fr.index)
-        fx, fy, cx, cy = intrinsics = camera_intrinsics(cam)
-        u, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        ray_per_z = np.sqrt(((u - cx) / fx) ** 2 + ((vv - cy) / fy) ** 2 + 1.0)
+        intrinsics = camera_intrinsics(cam)
         # GT z (metres) -> distance along the ray in model units; invalid depth (0) sees nothing
-        gt_depth = np.where(z > 0, z * ray_per_z * units, -1e9).astype(np.float32)
+        gt_depth = np.where(z > 0, z * ray_length_per_z(h, w, intrinsics) * units, -1e9).astype(np.float32)
         surface = fr.accumulation >= args.min_accumulation
         c2w = cam.camera_to_worlds[0].cpu().numpy()
         labels = {"run": (fr.instance, fr.confidence), "GT": (gt_inst.astype(np.int64), np.ones((h, w), np.float32))}

@@ -72,6 +72,16 @@ def visible_pixels(points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float,
     return idx[seen], vi[seen], ui[seen]
 
 
+def ray_length_per_z(height: int, width: int, intrinsics: Tuple[float, float, float, float]) -> np.ndarray:
+    """(H, W) length of each pixel-centre ray per unit of camera z: distance along the ray = z × this.
+
+    nerfstudio renders depth as the distance along each pixel's unit ray; sensor depth maps are camera z.
+    """
+    fx, fy, cx, cy = intrinsics
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    return np.sqrt(((u - cx) / fx) ** 2 + ((v - cy) / fy) ** 2 + 1.0)
+
+
 class LabelVotes:
     """Per point, how often each label was seen over pinhole views, and the summed confidence of those sightings.
 

@@ -8,6 +8,7 @@ import pytest
 from cues3d_ns.core.geometry import (
     LabelVotes,
     instance_scores,
+    ray_length_per_z,
     to_input_frame,
     to_model_frame,
     visible_pixels,
@@ -84,6 +85,13 @@ def test_projection_respects_occlusion():
                     [100.0, 0.0, -1.0]])  # outside the image
     idx, rows, cols = visible_pixels(pts, c2w, (5.0, 5.0, 2.5, 2.5), depth, tolerance=0.05)
     assert idx.tolist() == [0] and rows.tolist() == [2] and cols.tolist() == [2]
+
+
+def test_ray_length_per_z_turns_camera_z_into_distance_along_the_ray():
+    # 3x3 image, f = 1, centre at 1.5: the centre pixel's ray is the optical axis; a corner's ends at (±1, ±1, 1)
+    k = ray_length_per_z(3, 3, (1.0, 1.0, 1.5, 1.5))
+    assert k.shape == (3, 3) and k[1, 1] == 1.0
+    assert np.allclose(k[[0, 0, 2, 2], [0, 2, 0, 2]], np.sqrt(3.0)) and np.isclose(k[0, 1], np.sqrt(2.0))
 
 
 def test_label_votes_take_the_majority_of_the_views_that_see_a_point():
