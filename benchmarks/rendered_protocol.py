@@ -14,8 +14,9 @@ either part swapped for the scene's ground truth:
 
 The first row is the protocol itself (its AP equals ``cues3d eval``'s rendered row); GT labels + rendered depth is
 the most the protocol can give with this geometry, run labels + GT depth what these labels would score with true
-geometry. Needs a scene whose ``gt/`` has per-frame instance and depth maps of the training views (``cues3d synth``
-writes them; ``cues3d convert`` writes depth and, from ScanNet's label maps, instances).
+geometry. Needs a scene whose ``gt/`` has per-frame instance and depth maps of the training views, the depth
+registered to the colour camera (``cues3d synth`` writes them); a separate depth camera (``gt/depth/intrinsics.json``,
+as ScanNet's conversions have) is refused rather than compared pixel to pixel.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def main() -> None:
         depth_file,
         protocol_rows,
         read_depth,
+        read_depth_intrinsics,
         read_gt_classes,
         read_gt_instance_names,
     )
@@ -54,6 +56,9 @@ def main() -> None:
 
     config, pipeline, step = load_pipeline(args.load_config, test_mode="test")
     gt = args.gt or Path(config.pipeline.datamanager.data) / "gt"
+    if read_depth_intrinsics(gt) is not None:
+        raise SystemExit(f"{gt / 'depth'}: depth from a separate camera (intrinsics.json); this benchmark compares "
+                         "depth and colour pixel to pixel, so it needs depth registered to the colour images")
     v = read_ply(gt / layout.GT_POINTS_FILE)
     xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
     gt_labels = np.loadtxt(gt / layout.GT_POINT_LABELS_FILE, dtype=np.int64).reshape(-1)

@@ -283,6 +283,20 @@ def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
     assert objects and all(len(line.split("|")) == 6 for line in objects)
 
 
+def test_rendered_protocol_benchmark_refuses_depth_from_another_camera(trained, scene, tmp_path):
+    """GT depth from a separate depth camera (ScanNet's gt/depth/intrinsics.json) cannot be compared pixel to pixel
+    with the colour views: one line naming the folder instead of wrong numbers."""
+    run_dir, _ = trained
+    gt = tmp_path / "gt"
+    shutil.copytree(scene / "gt", gt)
+    (gt / "depth" / "intrinsics.json").write_text(json.dumps({"fl_x": 50, "fl_y": 50, "cx": 32, "cy": 24, "w": 64,
+                                                              "h": 48}))
+    script = Path(__file__).parents[2] / "benchmarks" / "rendered_protocol.py"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt", gt], check=False)
+    assert proc.returncode != 0
+    assert f"{gt / 'depth'}: depth from a separate camera" in proc.stderr
+
+
 def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained, tmp_path):
     """The README's `python benchmarks/phase2_variants.py --load-config RUN/config.yml --gt-depth` on the tiny run:
     one row per variant and depth source, the paper row without the passes, and nothing written into the run."""
