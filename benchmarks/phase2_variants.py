@@ -1,13 +1,15 @@
 """Phase-2 variants on one trained checkpoint: every training view rendered once, then each variant's 3D masks,
 disambiguation and grouping scores (ARI/NMI against the scene's GT objects) on the same renders (prints a table).
 
-    python benchmarks/phase2_variants.py --load-config RUN/config.yml [--gt-depth] [--phase2-pixel-stride N]
+    python benchmarks/phase2_variants.py --load-config RUN/config.yml [--gt-depth] [--gt GT] [--phase2-pixel-stride N]
         [--output variants.json] [--variants NAME_PART ...]
 
 Phase 2 is deterministic given the renders, so each row equals what ``cues3d disambiguate --load-config
 RUN/config.yml <the row's overrides>`` reports, without rendering the views once per variant. ``--gt-depth`` adds
 every variant again with the 3D points back-projected from the scene's GT depth (``gt/depth/<stem>.png``, z in
-millimetres) instead of the rendered depth: the ceiling of the grouping when the geometry is perfect. The run's
+millimetres, or ``.npy`` in metres) instead of the rendered depth: the ceiling of the grouping when the geometry is
+perfect. It needs depth registered to the colour images, as ``cues3d synth`` writes; a separate depth camera
+(``gt/depth/intrinsics.json``, ScanNet conversions) is refused before anything renders. The run's
 checkpoint is the *latest* one in its folder: to score the phase-2 input of a finished run, point it at a copy of
 the run holding only the checkpoint of the step before the switch.
 """
@@ -20,7 +22,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 PAPER = dict(rejoin_within_groups=False, min_views_per_instance=1, mask_cluster_cell=0.0)
@@ -50,17 +51,22 @@ BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, depth_gap_k
             unsupported_instances="join", rejoin_same_class="off")
 
 
-def gt_points(camera, scene: Path, stem: str, units_per_metre: float) -> np.ndarray:
-    """(H, W, 3) points in the model frame from the GT z-depth (NaN where the GT has none)."""
+def gt_points(camera, gt: Path, stem: str, units_per_metre: float) -> np.ndarray:
+    """(H, W, 3) points in the model frame from the GT z-depth (NaN where the GT has none).
+
+    The depth must be registered to the colour image (``cues3d synth`` writes it so): ``main`` refuses a separate
+    depth camera (``gt/depth/intrinsics.json``, as ScanNet conversions have) before anything renders."""
     from cues3d_ns.core.geometry import ray_length_per_z
+    from cues3d_ns.runs.evaluate import depth_file, read_depth
     from cues3d_ns.runs.render import camera_intrinsics
 
-    z = cv2.imread(str(scene / "gt" / "depth" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
-    if z is None:
-        raise SystemExit(f"{scene / 'gt' / 'depth' / (stem + '.png')}: missing (--gt-depth needs GT depth maps)")
-    z = z.astype(np.float64) / 1000.0
+    path = depth_file(gt, stem)
+    z = read_depth(path).astype(np.float64)
+    h, w = int(camera.height), int(camera.width)
+    if z.shape != (h, w):
+        raise SystemExit(f"{path}: {z.shape[1]}x{z.shape[0]} depth for a {w}x{h} training view (--gt-depth compares "
+                         "depth and colour pixel to pixel)")
     rays = camera.generate_rays(camera_indices=0, keep_shape=True)
-    h, w = z.shape
     ray_per_z = ray_length_per_z(h, w, camera_intrinsics(camera))
     p = rays.origins.numpy() + rays.directions.numpy() * (z * ray_per_z * units_per_metre)[..., None]
     p[z <= 0] = np.nan
@@ -71,6 +77,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--load-config", type=Path, required=True, help="the run's config.yml")
     parser.add_argument("--gt-depth", action="store_true", help="also every variant with GT-depth points")
+    parser.add_argument("--gt", type=Path, default=None,
+                        help="GT folder with instance/ and depth/ of the training views (default: the run's --data/gt)")
     parser.add_argument("--output", type=Path, default=None, help="also write the rows as JSON")
     parser.add_argument("--phase2-pixel-stride", type=int, default=None,
                         help="every variant with this stride (default: the run's config; runs saved before the "
@@ -91,10 +99,20 @@ def main() -> None:
         pipeline.config.phase2_pixel_stride = args.phase2_pixel_stride
     maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
     scene = Path(config.pipeline.datamanager.data)
-    gt_dir = pipeline.config.gt_instance_dir or scene / "gt" / "instance"
+    gt = args.gt or scene / "gt"
+    if args.gt is not None:
+        pipeline.config.gt_instance_dir = args.gt / "instance"  # what run_phase2 scores the grouping against
+    gt_dir = pipeline.config.gt_instance_dir or gt / "instance"
     if not Path(gt_dir).is_dir():
         raise SystemExit(f"{gt_dir}: no GT instance maps, nothing to score the grouping against")
     names = pipeline.datamanager.train_dataparser_outputs.image_filenames
+    if args.gt_depth:
+        from cues3d_ns.runs.evaluate import read_depth_intrinsics
+
+        if read_depth_intrinsics(gt) is not None:
+            raise SystemExit(f"{gt / 'depth'}: depth from a separate camera (intrinsics.json); --gt-depth "
+                             "compares depth and colour pixel to pixel, so it needs depth registered to the colour "
+                             "images (as `cues3d synth` writes)")
     render = pipeline.model.render_depth_and_instances
     refine = pipeline.model.refined_train_camera
     cache, state = {}, {"gt": False, "view": None}
@@ -109,7 +127,7 @@ def main() -> None:
             cache[key] = render(camera, *a, **k)
         out = dict(cache[key])
         if state["gt"]:
-            out["points"] = torch.from_numpy(gt_points(camera, scene, Path(names[state["view"]]).stem,
+            out["points"] = torch.from_numpy(gt_points(camera, gt, Path(names[state["view"]]).stem,
                                                        pipeline.scene_scale()))
             out["accumulation"] = torch.ones_like(out["accumulation"])  # GT depth: every pixel is a surface
             out["expected_depth"] = out["depth"]

@@ -523,3 +523,18 @@ def test_viewer_in_headless_browser(trained, tmp_path):
     finally:
         _stop(viewer)
         log.close()
+
+
+def test_phase2_variants_benchmark_refuses_gt_depth_from_another_camera(trained, scene, tmp_path):
+    """`--gt-depth` back-projects GT depth through the colour camera; a separate depth camera (ScanNet's
+    gt/depth/intrinsics.json) would give wrong GT-depth rows, so it stops with one line naming the folder."""
+    run_dir, _ = trained
+    gt = tmp_path / "gt"
+    shutil.copytree(scene / "gt", gt)
+    (gt / "depth" / "intrinsics.json").write_text(json.dumps({"fl_x": 50, "fl_y": 50, "cx": 32, "cy": 24, "w": 64,
+                                                              "h": 48}))
+    script = Path(__file__).parents[2] / "benchmarks" / "phase2_variants.py"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--gt", gt,
+                "--variants", "paper"], check=False)
+    assert proc.returncode != 0
+    assert f"{gt / 'depth'}: depth from a separate camera" in proc.stderr
