@@ -44,11 +44,16 @@ VARIANTS = [
     ("default, tree tau_n 200", dict(DEFAULT, min_matches=200)),
     ("default, tree without tau_n", dict(DEFAULT, min_matches=1 << 30)),
     ("+ rejoin same class: stuff (default)", dict(DEFAULT, rejoin_same_class="stuff")),
+    ("default + separating views 2", dict(DEFAULT, rejoin_same_class="stuff", separating_views=2)),
+    ("default + separating views 3", dict(DEFAULT, rejoin_same_class="stuff", separating_views=3)),
+    ("default + separating views 5", dict(DEFAULT, rejoin_same_class="stuff", separating_views=5)),
+    ("default + separating views 10", dict(DEFAULT, rejoin_same_class="stuff", separating_views=10)),
+    ("default + separating views 20", dict(DEFAULT, rejoin_same_class="stuff", separating_views=20)),
     ("+ rejoin same class: all", dict(DEFAULT, rejoin_same_class="all")),
 ]
 BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, depth_gap_keeps_masks=False, mask_erosion=0,
             phase2_downscale=1, skip_disambiguation=False,
-            unsupported_instances="join", rejoin_same_class="off")
+            unsupported_instances="join", rejoin_same_class="off", separating_views=0)
 
 
 def gt_points(camera, gt: Path, stem: str, units_per_metre: float) -> np.ndarray:

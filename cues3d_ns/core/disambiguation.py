@@ -398,6 +398,39 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def _shared_views(seen: np.ndarray, a: int, b: int) -> int:
+    """Views in which labels ``a`` and ``b`` both have a mask."""
+    return int(np.count_nonzero(seen[a] & seen[b]))
+
+
+def _edges_apart_in_views(pla, plb, o, seen: np.ndarray, separating_views: int):
+    """``multi_match="best"`` edges that keep labels seen apart in ``separating_views`` views separate.
+
+    Candidates go in order of overlap (largest first; ties: smaller la, then smaller lb); each lb joins the first
+    la whose views -- grown by the lbs already joined to it in this comparison -- share fewer than
+    ``separating_views`` views with its own.  Without refusals this is the plain "best" rule (each lb: its
+    largest-overlap la).  ``seen``'s rows of the joined la are updated here."""
+    order = np.lexsort((plb, pla, -o))
+    taken = set()
+    edges_la, edges_lb = [], []
+    grown = {}
+    for la, lb in zip(pla[order].tolist(), plb[order].tolist()):
+        if lb in taken:
+            continue
+        row = grown.get(la, seen[la])
+        if int(np.count_nonzero(row & seen[lb])) >= separating_views:
+            continue
+        grown[la] = row | seen[lb]
+        taken.add(lb)
+        edges_la.append(la)
+        edges_lb.append(lb)
+    if not edges_la:
+        return None, None
+    for la, row in grown.items():
+        seen[la] = row
+    return np.asarray(edges_la, dtype=np.int64), np.asarray(edges_lb, dtype=np.int64)
+
+
 def _merge(
     A: _Cloud,
     B: _Cloud,
@@ -412,8 +445,13 @@ def _merge(
     workers: int,
     need_cloud: bool,
     counters: _GroupCounters,
+    seen: Optional[np.ndarray] = None,
+    separating_views: int = 0,
 ) -> Optional[_Cloud]:
-    """Compare ``A`` and ``B`` (Alg. 1), update the union-find, return the merged cloud."""
+    """Compare ``A`` and ``B`` (Alg. 1), update the union-find, return the merged cloud.
+
+    ``seen`` (labels x views, bool; rows of roots are the unions of their masks' views) with ``separating_views``
+    > 0 refuses a join of two labels that both have masks in that many views (see :func:`disambiguate`)."""
     counters.comparisons += 1
     L = parent.shape[0]
     lo = np.minimum(A.lo, B.lo)
@@ -439,7 +477,8 @@ def _merge(
             o = int(np.count_nonzero(hit))
             la, lb = A.labs, B.labs
             if o and (2 * o > min(lab_size[la[0]], lab_size[lb[0]]) or o > min_matches):
-                edges_la, edges_lb = la, lb
+                if seen is None or _shared_views(seen, la[0], lb[0]) < separating_views:
+                    edges_la, edges_lb = la, lb
         elif hit.any():
             la = A.lab[j[hit]]
             lb = B.lab[hit]
@@ -448,7 +487,9 @@ def _merge(
             # Label sizes in voxels of the current clouds, snapshotted before relabelling.
             less = np.minimum(lab_size[pla], lab_size[plb])
             ok = (2 * o > less) | (o > min_matches)
-            if ok.any():
+            if ok.any() and seen is not None:
+                edges_la, edges_lb = _edges_apart_in_views(pla[ok], plb[ok], o[ok], seen, separating_views)
+            elif ok.any():
                 pla, plb, o = pla[ok], plb[ok], o[ok]
                 if multi_match == "best":
                     # Per lb keep the la with the largest overlap; tie -> smaller la.
@@ -477,6 +518,8 @@ def _merge(
     # every B label (A holds earlier masks), so the root of a joined set is its smallest label:
     # for "best" that is the la itself (each lb has one edge, so components are stars on la).
     if multi_match == "best":
+        if seen is not None:  # the greedy edges already united their rows of views; the fast path did not
+            np.logical_or.at(seen, edges_la, seen[edges_lb])
         parent[edges_lb] = edges_la
         nodes = np.concatenate((edges_la, edges_lb))
         counters.merges += int(edges_lb.shape[0])
@@ -540,10 +583,13 @@ def _group_roots(
     multi_match: str,
     workers: int,
     counters: _GroupCounters,
+    frames: Optional[np.ndarray] = None,
+    separating_views: int = 0,
 ) -> np.ndarray:
     """Root mask (local index) of every mask of one group; empty masks are their own root.
 
-    ``masks``: ``_prepare`` output per mask, in frame order.
+    ``masks``: ``_prepare`` output per mask, in frame order; ``frames``: each mask's view (only with
+    ``separating_views`` > 0).
     """
     L = len(masks)
     parent = np.arange(L, dtype=np.int64)
@@ -559,6 +605,11 @@ def _group_roots(
     sub_parent = np.arange(n, dtype=np.int64)
     lab_size = np.array([c.lab.shape[0] for c in leaves], dtype=np.int64)
     flag = np.zeros(n, dtype=bool)
+    seen = None
+    if separating_views > 0:
+        _, view = np.unique(np.asarray(frames)[nonempty], return_inverse=True)
+        seen = np.zeros((n, int(view.max()) + 1), dtype=bool)
+        seen[np.arange(n), view.reshape(-1)] = True
 
     clouds: List[_Cloud] = leaves
     rounds = 0
@@ -580,6 +631,8 @@ def _group_roots(
                     workers=workers,
                     need_cloud=not last_round,  # the root's cloud is never used
                     counters=counters,
+                    seen=seen,
+                    separating_views=separating_views,
                 )
             )
         if len(clouds) % 2:
@@ -610,6 +663,20 @@ def _check_params(voxel_size, match_distance, min_matches, multi_match, workers)
         raise ValueError("min_matches must be >= 0")
     if multi_match not in _MULTI_MATCH_MODES:
         raise ValueError(f"multi_match must be one of {_MULTI_MATCH_MODES}, got {multi_match!r}")
+
+
+def _check_frames(frames, n: int, separating_views: int) -> Optional[np.ndarray]:
+    """Per-mask views as an int64 array (None when the view rule is off)."""
+    if not separating_views >= 0:
+        raise ValueError("separating_views must be >= 0")
+    if separating_views == 0:
+        return None
+    if frames is None:
+        raise ValueError("separating_views needs each mask's frame")
+    fr = np.asarray(frames, dtype=np.int64).reshape(-1)
+    if fr.shape[0] != n:
+        raise ValueError(f"got {n} masks but {fr.shape[0]} frames")
+    return fr
 
 
 def _first_appearance_ids(roots: np.ndarray) -> np.ndarray:
@@ -665,6 +732,8 @@ def disambiguate(
     multi_match: str = "best",
     workers: int = -1,
     return_stats: bool = False,
+    frames: Optional[Union[Sequence[int], np.ndarray]] = None,
+    separating_views: int = 0,
 ):
     """Give every 2D mask a globally unique instance ID (Cues3D Alg. 1, per rendered-ID group).
 
@@ -685,6 +754,13 @@ def disambiguate(
             Groups run in parallel and large k-d tree queries are split; the result does not
             depend on it.
         return_stats: also return a :class:`DisambiguationStats`.
+        frames: ``(L,)`` the view of each mask; needed with ``separating_views``.
+        separating_views: beyond the paper; 0 (default) = off.  Two labels that both have their own mask in this
+            many views are never joined: in those views the segmenter drew them as two objects, which 3D overlap
+            alone cannot tell from one object -- a cup standing on a table has every point within ``tau_d`` of the
+            table's, so the half-overlap rule joins it whenever the instance field gave both one slot.  Needs
+            ``multi_match="best"``; each B label then joins its best-overlapping A label among those it is not
+            separated from.
 
     Returns:
         ``(L,)`` int64 IDs ``>= 1``; masks judged to be one object share exactly one value.  IDs are
@@ -696,6 +772,9 @@ def disambiguate(
     L = len(points)
     if gid.shape[0] != L:
         raise ValueError(f"got {L} point arrays but {gid.shape[0]} group ids")
+    fr = _check_frames(frames, L, separating_views)
+    if separating_views > 0 and multi_match != "best":
+        raise ValueError("separating_views needs multi_match='best'")
 
     roots = np.arange(L, dtype=np.int64)
     members_per_group: List[np.ndarray] = []
@@ -715,7 +794,8 @@ def disambiguate(
         prepared = [_prepare(points[i]) for i in members]
         counters.empty = sum(1 for m in prepared if m.shape[0] == 0)
         local = _group_roots(
-            prepared, voxel_size, match_distance, min_matches, multi_match, query_workers, counters
+            prepared, voxel_size, match_distance, min_matches, multi_match, query_workers, counters,
+            frames=None if fr is None else fr[members], separating_views=separating_views,
         )
         return local, counters
 
@@ -768,6 +848,8 @@ def rejoin_within_groups(
     min_matches: float = float("inf"),
     *,
     max_sweeps: int = 100,
+    frames: Optional[Union[Sequence[int], np.ndarray]] = None,
+    separating_views: int = 0,
 ) -> np.ndarray:
     """Compare the instances of each rendered group again, all pairs, until nothing joins.
 
@@ -795,11 +877,15 @@ def rejoin_within_groups(
         voxel_size, match_distance: as in :func:`disambiguate` (same units).
         min_matches: instances also join when more than this many points match (``inf``: never by count alone).
         max_sweeps: safety bound (each sweep that changes anything removes at least one instance).
+        frames, separating_views: as in :func:`disambiguate`: two instances that both have masks in
+            ``separating_views`` views are never joined (the partner is then the best one it is not separated from,
+            and a sweep's unions keep the rule for the joined sets too); 0 = off.
 
     Returns:
         ``(L,)`` int64 IDs ``1..K`` in order of first appearance; instances of different groups never share one.
     """
     _check_params(voxel_size, match_distance, min_matches, "best", 1)
+    fr = _check_frames(frames, len(points), separating_views)
     ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
     gid = np.asarray(group_ids).reshape(-1)
     if ids.shape[0] != len(points) or gid.shape[0] != len(points):
@@ -823,9 +909,12 @@ def rejoin_within_groups(
             hi = {lab: clouds[lab].max(axis=0) for lab in order}
             trees = {}
             best = {}  # smaller label -> (overlap, larger label)
+            views = {} if fr is None else {lab: set(fr[members[ids[members] == lab]].tolist()) for lab in clouds}
             for a_pos, big in enumerate(order):
                 for small in order[a_pos + 1:]:
                     if ((lo[small] >= hi[big] + match_distance).any() or (lo[big] >= hi[small] + match_distance).any()):
+                        continue
+                    if fr is not None and len(views[big] & views[small]) >= separating_views:
                         continue
                     if big not in trees:
                         trees[big] = cKDTree(clouds[big])
@@ -849,6 +938,10 @@ def rejoin_within_groups(
             for small, (_, big) in sorted(best.items()):
                 ra, rb = find(big), find(small)
                 if ra != rb:
+                    if fr is not None:  # two partners of one instance may be separated from each other
+                        if len(views[ra] & views[rb]) >= separating_views:
+                            continue
+                        views[min(ra, rb)] = views[ra] | views[rb]
                     parent[max(ra, rb)] = min(ra, rb)
             lut = {lab: find(lab) for lab in clouds}
             ids[members] = [lut.get(v, v) for v in ids[members].tolist()]

@@ -88,6 +88,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """After the pairwise tree, compare every two instances of one rendered group again (all their masks' points) with the tree's half-overlap rule (and rejoin-min-matches) until none joins: repairs objects whose views the tree split into labels it never compares again (beyond the paper; False = the paper's tree only)."""
     rejoin_min_matches: float = float("inf")
     """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
+    separating_views: int = 0
+    """Two instances that both have their own mask in this many training views are never joined by the rejoin pass, and the tree never joins two masks of one view: the segmenter drew them apart there, while 3D overlap cannot tell a cup standing on a table from the table (every cup point lies within tau_d of it); an object the segmenter split in fewer views is rejoined. 0 = off (beyond the paper; README Results)."""
     rejoin_same_class: Literal["off", "stuff", "all"] = "stuff"
     """Last, compare the instances of one semantic class across rendered groups with the rejoin pass's half-overlap rule (each instance's class: the majority of its masks' classes in the scene's 2D semantic maps; skipped without semantics/ + classes.txt): joins a surface the instance field split over two slots. 'stuff': wall, floor and ceiling only (grouping ARI +13.8 / +1.1 on two captures); 'all': every class, which also joined look-alike things; 'off': the passes before (beyond the paper; README Results)."""
     instance_numbering: Literal["area", "rendered"] = "area"
@@ -305,9 +307,14 @@ class Cues3DPipeline(VanillaPipeline):
         scale = self.threshold_scale()
         groups = np.asarray(masks.group_ids, dtype=np.int64)
         units = dict(voxel_size=self.config.voxel_size * scale, match_distance=self.config.match_distance * scale)
-        ids = disambiguate(masks.points, groups, **units, min_matches=self.config.min_matches)
+        # separating-views: the tree sees the views one comparison at a time, so it keeps every two masks of one view
+        # apart; the rejoin pass sees whole instances and applies the count (an object split in few views rejoins).
+        k = self.config.separating_views
+        ids = disambiguate(masks.points, groups, **units, min_matches=self.config.min_matches, frames=masks.frame,
+                           separating_views=min(k, 1))
         if self.config.rejoin_within_groups:  # its own count rule: see rejoin_min_matches
-            ids = rejoin_within_groups(masks.points, groups, ids, **units, min_matches=self.config.rejoin_min_matches)
+            ids = rejoin_within_groups(masks.points, groups, ids, **units, min_matches=self.config.rejoin_min_matches,
+                                       frames=masks.frame, separating_views=k)
         ids = absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
                                  min_views=self.config.min_views_per_instance,
                                  unsupported=self.config.unsupported_instances)

@@ -502,3 +502,58 @@ def test_absorb_picks_the_instance_with_most_views_then_points():
     assert out[0] != out[2]
     with pytest.raises(ValueError):
         absorb_unsupported(ids, np.zeros(5), frames, npts, min_views=0)
+
+
+def _cup_on_table_views(rng, views=6, split_table_views=0):
+    """One rendered group: per view a 1 m table top and a 6 cm cup standing on it (every cup point within tau_d of
+    the table); in the first ``split_table_views`` views the segmenter drew the table as two halves."""
+    points, frames, what = [], [], []
+    for f in range(views):
+        table = rng.uniform([0.0, 0.0, 0.7], [1.0, 1.0, 0.7], (2000, 3))
+        parts = [table[table[:, 0] < 0.5], table[table[:, 0] >= 0.5]] if f < split_table_views else [table]
+        for p in parts:
+            points.append(p), frames.append(f), what.append("table")
+        points.append(rng.uniform([0.47, 0.47, 0.7], [0.53, 0.53, 0.8], (200, 3)))
+        frames.append(f), what.append("cup")
+    return points, np.asarray(frames), np.asarray(what)
+
+
+def test_separating_views_keeps_a_cup_on_a_table_apart():
+    """The paper's rule joins the cup to the table it stands on (half-overlap: every cup voxel has a table voxel
+    within tau_d). With separating views the tree never joins two masks of one view and the rejoin pass keeps two
+    instances that have their own masks in >= K views apart: table and cup are one instance each."""
+    points, frames, what = _cup_on_table_views(np.random.default_rng(7))
+    groups = np.zeros(len(points), dtype=np.int64)
+    assert len(np.unique(disambiguate(points, groups, V, TAU_D, TAU_N))) == 1  # the paper's tree: one instance
+    ids = disambiguate(points, groups, V, TAU_D, TAU_N, frames=frames, separating_views=1)
+    ids = rejoin_within_groups(points, groups, ids, V, TAU_D, frames=frames, separating_views=2)
+    assert len(np.unique(ids[what == "table"])) == 1 and len(np.unique(ids[what == "cup"])) == 1
+    assert ids[what == "table"][0] != ids[what == "cup"][0]
+    # without the rule the rejoin pass joins what the tree kept apart
+    assert len(np.unique(rejoin_within_groups(points, groups, ids, V, TAU_D))) == 1
+
+
+def test_separating_views_rejoins_an_object_split_in_fewer_views():
+    """A table the segmenter split into halves in 2 of 6 views: at K = 3 the rejoin pass joins the halves back (they
+    share 2 views), so every table mask ends in one instance, and the cup stays its own instance in at least 5 of
+    its 6 views. Not all 6: the tree compares masks of different views one pair at a time, and view 0's cup meets
+    view 1's table half alone at a leaf, where no view is shared yet (the known limit of a rule that sees views)."""
+    points, frames, what = _cup_on_table_views(np.random.default_rng(8), split_table_views=2)
+    groups = np.zeros(len(points), dtype=np.int64)
+    ids = disambiguate(points, groups, V, TAU_D, TAU_N, frames=frames, separating_views=1)
+    ids = rejoin_within_groups(points, groups, ids, V, TAU_D, frames=frames, separating_views=3)
+    table = np.unique(ids[what == "table"])
+    assert len(table) == 1
+    cup_ids, counts = np.unique(ids[what == "cup"], return_counts=True)
+    assert cup_ids[counts.argmax()] != table[0] and counts.max() >= 5
+
+
+def test_separating_views_off_is_the_paper_rule_and_checks_its_inputs():
+    points, frames, _ = _cup_on_table_views(np.random.default_rng(9), views=3)
+    groups = np.zeros(len(points), dtype=np.int64)
+    np.testing.assert_array_equal(disambiguate(points, groups, V, TAU_D, TAU_N, frames=frames, separating_views=0),
+                                  disambiguate(points, groups, V, TAU_D, TAU_N))
+    with pytest.raises(ValueError, match="frame"):
+        disambiguate(points, groups, V, TAU_D, TAU_N, separating_views=1)
+    with pytest.raises(ValueError, match="best"):
+        disambiguate(points, groups, V, TAU_D, TAU_N, frames=frames, separating_views=1, multi_match="union")

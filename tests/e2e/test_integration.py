@@ -307,7 +307,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--phase2-pixel-stride",
                 "2", "--output", out])
     rows = json.loads(out.read_text())
-    assert len(rows) == 32 and {r["depth"] for r in rows} == {"rendered", "gt"}
+    assert len(rows) == 42 and {r["depth"] for r in rows} == {"rendered", "gt"}
     assert "10 views rendered once, phase-2 pixel stride 2;" in proc.stdout
     by = {(r["depth"], r["variant"]): r for r in rows}
     paper = by[("rendered", "paper: pairwise tree only")]

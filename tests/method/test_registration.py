@@ -171,6 +171,30 @@ def test_rejoin_pass_gets_its_own_tau_n(monkeypatch):
     assert calls["rejoin_within_groups"]["min_matches"] == 120
 
 
+def test_separating_views_reaches_phase_2():
+    """--pipeline.separating-views K: phase 2 gives the tree each mask's view (two masks of one view never join) and
+    the rejoin pass the count K. One group, two views, each with a floor patch and a flat patch lying on it (every
+    point within tau_d of the floor): off, the tree joins all four; on, floor and patch are two instances."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from cues3d_ns.core.mask_extraction import MaskSet
+    from cues3d_ns.method import pipeline as pl
+
+    config = pl.Cues3DPipelineConfig()
+    floor = np.stack(np.meshgrid(np.linspace(0, 1, 20), np.linspace(0, 1, 20), [0.0]), -1).reshape(-1, 3)
+    patch = np.stack(np.meshgrid(np.linspace(0.4, 0.5, 3), np.linspace(0.4, 0.5, 3), [0.03]), -1).reshape(-1, 3)
+    masks = MaskSet(points=[floor.astype(np.float32), patch.astype(np.float32), (floor + [0.01, 0, 0]).astype(np.float32),
+                            (patch + [0.01, 0, 0]).astype(np.float32)],
+                    group_ids=[1, 1, 1, 1], frame=[0, 0, 1, 1], mask_id=[1, 2, 1, 2], area=[400, 9, 400, 9])
+    fake = SimpleNamespace(config=config, threshold_scale=lambda: 1.0)
+    assert config.separating_views == 0
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 1, 1])
+    config.separating_views = 2
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 2, 1, 2])
+
+
 def test_unsupported_instances_reach_phase_2(monkeypatch):
     """--pipeline.unsupported-instances picks what absorb_unsupported does with instances seen in too few views;
     dropped masks come back as ID 0, which phase 2's map rewrite leaves unlabelled."""
