@@ -409,7 +409,7 @@ def _edges_apart_in_views(pla, plb, o, seen: np.ndarray, separating_views: int):
     Candidates go in order of overlap (largest first; ties: smaller la, then smaller lb); each lb joins the first
     la whose views -- grown by the lbs already joined to it in this comparison -- share fewer than
     ``separating_views`` views with its own.  Without refusals this is the plain "best" rule (each lb: its
-    largest-overlap la).  ``seen``'s rows of the joined la are updated here."""
+    largest-overlap la).  ``seen`` is only read: ``_merge`` unites the rows of the joined labels."""
     order = np.lexsort((plb, pla, -o))
     taken = set()
     edges_la, edges_lb = [], []
@@ -418,7 +418,7 @@ def _edges_apart_in_views(pla, plb, o, seen: np.ndarray, separating_views: int):
         if lb in taken:
             continue
         row = grown.get(la, seen[la])
-        if int(np.count_nonzero(row & seen[lb])) >= separating_views:
+        if np.count_nonzero(row & seen[lb]) >= separating_views:
             continue
         grown[la] = row | seen[lb]
         taken.add(lb)
@@ -426,8 +426,6 @@ def _edges_apart_in_views(pla, plb, o, seen: np.ndarray, separating_views: int):
         edges_lb.append(lb)
     if not edges_la:
         return None, None
-    for la, row in grown.items():
-        seen[la] = row
     return np.asarray(edges_la, dtype=np.int64), np.asarray(edges_lb, dtype=np.int64)
 
 
@@ -518,7 +516,7 @@ def _merge(
     # every B label (A holds earlier masks), so the root of a joined set is its smallest label:
     # for "best" that is the la itself (each lb has one edge, so components are stars on la).
     if multi_match == "best":
-        if seen is not None:  # the greedy edges already united their rows of views; the fast path did not
+        if seen is not None:  # a joined label's views are its masks' views
             np.logical_or.at(seen, edges_la, seen[edges_lb])
         parent[edges_lb] = edges_la
         nodes = np.concatenate((edges_la, edges_lb))

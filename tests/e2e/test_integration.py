@@ -283,16 +283,19 @@ def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
     assert objects and all(len(line.split("|")) == 6 for line in objects)
 
 
-def test_rendered_protocol_benchmark_refuses_depth_from_another_camera(trained, scene, tmp_path):
-    """GT depth from a separate depth camera (ScanNet's gt/depth/intrinsics.json) cannot be compared pixel to pixel
-    with the colour views: one line naming the folder instead of wrong numbers."""
+@pytest.mark.parametrize("script, args", [("rendered_protocol.py", []),
+                                          ("phase2_variants.py", ["--gt-depth", "--variants", "paper"])])
+def test_benchmarks_refuse_gt_depth_from_another_camera(trained, scene, tmp_path, script, args):
+    """rendered_protocol.py and phase2_variants.py --gt-depth compare GT depth and the colour views pixel to pixel:
+    depth from a separate depth camera (ScanNet's gt/depth/intrinsics.json) would give wrong GT-depth rows, so each
+    stops with one line naming the folder instead."""
     run_dir, _ = trained
     gt = tmp_path / "gt"
     shutil.copytree(scene / "gt", gt)
     (gt / "depth" / "intrinsics.json").write_text(json.dumps({"fl_x": 50, "fl_y": 50, "cx": 32, "cy": 24, "w": 64,
                                                               "h": 48}))
-    script = Path(__file__).parents[2] / "benchmarks" / "rendered_protocol.py"
-    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt", gt], check=False)
+    path = Path(__file__).parents[2] / "benchmarks" / script
+    proc = run([sys.executable, path, "--load-config", run_dir / "config.yml", "--gt", gt, *args], check=False)
     assert proc.returncode != 0
     assert f"{gt / 'depth'}: depth from a separate camera" in proc.stderr
 
@@ -523,18 +526,3 @@ def test_viewer_in_headless_browser(trained, tmp_path):
     finally:
         _stop(viewer)
         log.close()
-
-
-def test_phase2_variants_benchmark_refuses_gt_depth_from_another_camera(trained, scene, tmp_path):
-    """`--gt-depth` back-projects GT depth through the colour camera; a separate depth camera (ScanNet's
-    gt/depth/intrinsics.json) would give wrong GT-depth rows, so it stops with one line naming the folder."""
-    run_dir, _ = trained
-    gt = tmp_path / "gt"
-    shutil.copytree(scene / "gt", gt)
-    (gt / "depth" / "intrinsics.json").write_text(json.dumps({"fl_x": 50, "fl_y": 50, "cx": 32, "cy": 24, "w": 64,
-                                                              "h": 48}))
-    script = Path(__file__).parents[2] / "benchmarks" / "phase2_variants.py"
-    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--gt", gt,
-                "--variants", "paper"], check=False)
-    assert proc.returncode != 0
-    assert f"{gt / 'depth'}: depth from a separate camera" in proc.stderr
