@@ -47,18 +47,16 @@ def main() -> None:
         depth_file,
         protocol_rows,
         read_depth,
-        read_depth_intrinsics,
         read_gt_classes,
         read_gt_instance_names,
+        require_registered_depth,
     )
     from cues3d_ns.runs.render import camera_intrinsics, dataparser_frame, render_frames
     from cues3d_ns.runs.session import load_pipeline
 
     config, pipeline, step = load_pipeline(args.load_config, test_mode="test")
     gt = args.gt or Path(config.pipeline.datamanager.data) / "gt"
-    if read_depth_intrinsics(gt) is not None:
-        raise SystemExit(f"{gt / 'depth'}: depth from a separate camera (intrinsics.json); this benchmark compares "
-                         "depth and colour pixel to pixel, so it needs depth registered to the colour images")
+    require_registered_depth(gt, "this benchmark")
     v = read_ply(gt / layout.GT_POINTS_FILE)
     xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
     gt_labels = np.loadtxt(gt / layout.GT_POINT_LABELS_FILE, dtype=np.int64).reshape(-1)

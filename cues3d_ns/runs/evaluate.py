@@ -155,6 +155,15 @@ def read_depth_intrinsics(gt: Path) -> Optional[Dict[str, float]]:
         raise label_io.LabelDataError(f"{path}: expected fl_x, fl_y, cx, cy, w, h of the depth camera ({err})") from err
 
 
+def require_registered_depth(gt: Path, why: str) -> None:
+    """Stop with one line naming ``gt/depth`` when its depth comes from a separate camera (``intrinsics.json``, as
+    ScanNet conversions have): ``why`` says what compares depth and colour pixel to pixel."""
+    if read_depth_intrinsics(gt) is not None:
+        raise SystemExit(f"{Path(gt) / DEPTH_DIR}: depth from a separate camera ({DEPTH_INTRINSICS_FILE}); {why} "
+                         "compares depth and colour pixel to pixel, so it needs depth registered to the colour images "
+                         "(as `cues3d synth` writes)")
+
+
 def intrinsics_at(k: Dict[str, float], width: int, height: int) -> Tuple[float, float, float, float]:
     """(fx, fy, cx, cy) of intrinsics ``k`` (with its own ``w``/``h``) for an image of ``width`` x ``height``."""
     sx, sy = width / float(k["w"]), height / float(k["h"])
