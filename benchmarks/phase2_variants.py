@@ -49,11 +49,21 @@ VARIANTS = [
     ("default + separating views 5", dict(DEFAULT, rejoin_same_class="stuff", separating_views=5)),
     ("default + separating views 10", dict(DEFAULT, rejoin_same_class="stuff", separating_views=10)),
     ("default + separating views 20", dict(DEFAULT, rejoin_same_class="stuff", separating_views=20)),
+    ("default + separating views 2, rejoin votes", dict(DEFAULT, rejoin_same_class="stuff", separating_views=2,
+                                                         views_vote="rejoin")),
+    ("default + separating views 3, rejoin votes", dict(DEFAULT, rejoin_same_class="stuff", separating_views=3,
+                                                         views_vote="rejoin")),
+    ("default + separating views 1, tree votes", dict(DEFAULT, rejoin_same_class="stuff", separating_views=1,
+                                                       views_vote="tree")),
+    ("default + separating views 2, tree votes", dict(DEFAULT, rejoin_same_class="stuff", separating_views=2,
+                                                       views_vote="tree")),
+    ("default + separating views 3, tree votes", dict(DEFAULT, rejoin_same_class="stuff", separating_views=3,
+                                                       views_vote="tree")),
     ("+ rejoin same class: all", dict(DEFAULT, rejoin_same_class="all")),
 ]
 BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, depth_gap_keeps_masks=False, mask_erosion=0,
             phase2_downscale=1, skip_disambiguation=False,
-            unsupported_instances="join", rejoin_same_class="off", separating_views=0)
+            unsupported_instances="join", rejoin_same_class="off", separating_views=0, views_vote="off")
 
 
 def gt_points(camera, gt: Path, stem: str, units_per_metre: float) -> np.ndarray:
@@ -112,12 +122,9 @@ def main() -> None:
         raise SystemExit(f"{gt_dir}: no GT instance maps, nothing to score the grouping against")
     names = pipeline.datamanager.train_dataparser_outputs.image_filenames
     if args.gt_depth:
-        from cues3d_ns.runs.evaluate import read_depth_intrinsics
+        from cues3d_ns.runs.evaluate import require_registered_depth
 
-        if read_depth_intrinsics(gt) is not None:
-            raise SystemExit(f"{gt / 'depth'}: depth from a separate camera (intrinsics.json); --gt-depth "
-                             "compares depth and colour pixel to pixel, so it needs depth registered to the colour "
-                             "images (as `cues3d synth` writes)")
+        require_registered_depth(gt, "--gt-depth")
     render = pipeline.model.render_depth_and_instances
     refine = pipeline.model.refined_train_camera
     cache, state = {}, {"gt": False, "view": None}

@@ -85,7 +85,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import List, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Callable, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -93,6 +93,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from cues3d_ns.core.semantics import instance_classes
+from cues3d_ns.core.view_votes import ViewSurface, kept_apart, masks_by_view, view_evidence
 
 __all__ = [
     "DisambiguationStats",
@@ -398,18 +399,22 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def _shared_views(seen: np.ndarray, a: int, b: int) -> int:
-    """Views in which labels ``a`` and ``b`` both have a mask."""
-    return int(np.count_nonzero(seen[a] & seen[b]))
+def _count_rule(seen: np.ndarray, separating_views: int) -> Callable[[List[int], List[int]], bool]:
+    """The views count as a ``refuse`` rule: two sets of labels are kept apart when their masks share
+    ``separating_views`` views (``seen`` is only read: ``_merge`` unites the rows of the joined labels)."""
+
+    def refuse(labs_a: List[int], labs_b: List[int]) -> bool:
+        return int(np.count_nonzero(seen[labs_a].any(axis=0) & seen[labs_b].any(axis=0))) >= separating_views
+
+    return refuse
 
 
-def _edges_apart_in_views(pla, plb, o, seen: np.ndarray, separating_views: int):
-    """``multi_match="best"`` edges that keep labels seen apart in ``separating_views`` views separate.
+def _edges_by_rule(pla, plb, o, refuse):
+    """``multi_match="best"`` edges under a ``refuse`` rule (lists of labels -> keep apart?).
 
     Candidates go in order of overlap (largest first; ties: smaller la, then smaller lb); each lb joins the first
-    la whose views -- grown by the lbs already joined to it in this comparison -- share fewer than
-    ``separating_views`` views with its own.  Without refusals this is the plain "best" rule (each lb: its
-    largest-overlap la).  ``seen`` is only read: ``_merge`` unites the rows of the joined labels."""
+    la that it is not kept apart from -- la grown by the lbs already joined to it in this comparison.  Without
+    refusals this is the plain "best" rule (each lb: its largest-overlap la)."""
     order = np.lexsort((plb, pla, -o))
     taken = set()
     edges_la, edges_lb = [], []
@@ -417,10 +422,10 @@ def _edges_apart_in_views(pla, plb, o, seen: np.ndarray, separating_views: int):
     for la, lb in zip(pla[order].tolist(), plb[order].tolist()):
         if lb in taken:
             continue
-        row = grown.get(la, seen[la])
-        if np.count_nonzero(row & seen[lb]) >= separating_views:
+        labs = grown.get(la, [la])
+        if refuse(labs, [lb]):
             continue
-        grown[la] = row | seen[lb]
+        grown[la] = labs + [lb]
         taken.add(lb)
         edges_la.append(la)
         edges_lb.append(lb)
@@ -445,12 +450,16 @@ def _merge(
     counters: _GroupCounters,
     seen: Optional[np.ndarray] = None,
     separating_views: int = 0,
+    refuse: Optional[Callable[[List[int], List[int]], bool]] = None,
 ) -> Optional[_Cloud]:
     """Compare ``A`` and ``B`` (Alg. 1), update the union-find, return the merged cloud.
 
     ``seen`` (labels x views, bool; rows of roots are the unions of their masks' views) with ``separating_views``
-    > 0 refuses a join of two labels that both have masks in that many views (see :func:`disambiguate`)."""
+    > 0 refuses a join of two labels that both have masks in that many views (see :func:`disambiguate`).
+    ``refuse`` (instead of the count): called with two lists of labels, True keeps them apart (the views' vote)."""
     counters.comparisons += 1
+    if refuse is None and seen is not None:
+        refuse = _count_rule(seen, separating_views)
     L = parent.shape[0]
     lo = np.minimum(A.lo, B.lo)
     hi = np.maximum(A.hi, B.hi)
@@ -475,7 +484,7 @@ def _merge(
             o = int(np.count_nonzero(hit))
             la, lb = A.labs, B.labs
             if o and (2 * o > min(lab_size[la[0]], lab_size[lb[0]]) or o > min_matches):
-                if seen is None or _shared_views(seen, la[0], lb[0]) < separating_views:
+                if refuse is None or not refuse([int(la[0])], [int(lb[0])]):
                     edges_la, edges_lb = la, lb
         elif hit.any():
             la = A.lab[j[hit]]
@@ -485,8 +494,8 @@ def _merge(
             # Label sizes in voxels of the current clouds, snapshotted before relabelling.
             less = np.minimum(lab_size[pla], lab_size[plb])
             ok = (2 * o > less) | (o > min_matches)
-            if ok.any() and seen is not None:
-                edges_la, edges_lb = _edges_apart_in_views(pla[ok], plb[ok], o[ok], seen, separating_views)
+            if ok.any() and refuse is not None:
+                edges_la, edges_lb = _edges_by_rule(pla[ok], plb[ok], o[ok], refuse)
             elif ok.any():
                 pla, plb, o = pla[ok], plb[ok], o[ok]
                 if multi_match == "best":
@@ -583,11 +592,13 @@ def _group_roots(
     counters: _GroupCounters,
     frames: Optional[np.ndarray] = None,
     separating_views: int = 0,
+    vote: Optional[Callable[[np.ndarray, np.ndarray], bool]] = None,
 ) -> np.ndarray:
     """Root mask (local index) of every mask of one group; empty masks are their own root.
 
     ``masks``: ``_prepare`` output per mask, in frame order; ``frames``: each mask's view (only with
-    ``separating_views`` > 0).
+    ``separating_views`` > 0); ``vote``: called with two arrays of local mask indices, True keeps them apart
+    (replaces the count).
     """
     L = len(masks)
     parent = np.arange(L, dtype=np.int64)
@@ -608,6 +619,19 @@ def _group_roots(
         _, view = np.unique(np.asarray(frames)[nonempty], return_inverse=True)
         seen = np.zeros((n, int(view.max()) + 1), dtype=bool)
         seen[np.arange(n), view.reshape(-1)] = True
+
+    refuse = None
+    if vote is not None:
+        where = np.asarray(nonempty, dtype=np.int64)
+
+        def refuse(labs_a: List[int], labs_b: List[int]) -> bool:  # labels are roots of sub_parent
+            root = sub_parent.copy()
+            while True:
+                up = sub_parent[root]
+                if np.array_equal(up, root):
+                    break
+                root = up
+            return vote(where[np.isin(root, labs_a)], where[np.isin(root, labs_b)])
 
     clouds: List[_Cloud] = leaves
     rounds = 0
@@ -631,6 +655,7 @@ def _group_roots(
                     counters=counters,
                     seen=seen,
                     separating_views=separating_views,
+                    refuse=refuse,
                 )
             )
         if len(clouds) % 2:
@@ -675,6 +700,34 @@ def _check_frames(frames, n: int, separating_views: int) -> Optional[np.ndarray]
     if fr.shape[0] != n:
         raise ValueError(f"got {n} masks but {fr.shape[0]} frames")
     return fr
+
+
+def _check_vote(fr: Optional[np.ndarray], surfaces, mask_ids, n: int) -> Optional[np.ndarray]:
+    """Per-mask IDs as an int64 array when the views' vote is on (separating views and surfaces given), else None."""
+    if fr is None or surfaces is None:
+        return None
+    mid = np.asarray(mask_ids, dtype=np.int64).reshape(-1) if mask_ids is not None else None
+    if mid is None or mid.shape[0] != n:
+        raise ValueError("the views' vote needs each mask's ID in its view (mask_ids, one per mask)")
+    return mid
+
+
+def _evidence(prepared, frames: np.ndarray, mask_ids: np.ndarray, surfaces, tolerance: float, mine, theirs,
+              index=None):
+    """:func:`~cues3d_ns.core.view_votes.view_evidence` of two sets of masks (indices into ``prepared``);
+    ``index``: ``{(frame, mask ID): index into prepared}`` of the masks that may be looked up (None: built here)."""
+    mine, theirs = np.asarray(mine, dtype=np.int64), np.asarray(theirs, dtype=np.int64)
+    cloud = [np.concatenate([prepared[i] for i in m] or [np.zeros((0, 3))]) for m in (mine, theirs)]
+    if index is None:
+        index = {(int(f), int(m)): i for i, (f, m) in enumerate(zip(frames.tolist(), mask_ids.tolist()))}
+
+    def mask_points(view: int, mask: int):
+        i = index.get((view, mask))
+        return None if i is None else prepared[i]
+
+    return view_evidence(cloud[0], masks_by_view(frames[mine], mask_ids[mine]), cloud[1],
+                         masks_by_view(frames[theirs], mask_ids[theirs]), surfaces, tolerance,
+                         mask_points=mask_points)
 
 
 def _first_appearance_ids(roots: np.ndarray) -> np.ndarray:
@@ -732,6 +785,8 @@ def disambiguate(
     return_stats: bool = False,
     frames: Optional[Union[Sequence[int], np.ndarray]] = None,
     separating_views: int = 0,
+    mask_ids: Optional[Union[Sequence[int], np.ndarray]] = None,
+    surfaces: Optional[Mapping[int, ViewSurface]] = None,
 ):
     """Give every 2D mask a globally unique instance ID (Cues3D Alg. 1, per rendered-ID group).
 
@@ -759,6 +814,12 @@ def disambiguate(
             table's, so the half-overlap rule joins it whenever the instance field gave both one slot.  Needs
             ``multi_match="best"``; each B label then joins its best-overlapping A label among those it is not
             separated from.
+        mask_ids, surfaces: with ``separating_views`` > 0, each mask's ID in its view and per view its
+            :class:`~cues3d_ns.core.view_votes.ViewSurface`: the views then vote
+            (:func:`~cues3d_ns.core.view_votes.view_evidence`, tolerance ``match_distance``; two labels stay apart
+            when at least ``separating_views`` views separate them and more separate than join).  A view where
+            only one label has a mask also separates them when the other's points, seen from it, lie on another
+            mask -- the cup of view 3 and the table of view 7 meet alone at a leaf, and view 7 drew the cup apart.
 
     Returns:
         ``(L,)`` int64 IDs ``>= 1``; masks judged to be one object share exactly one value.  IDs are
@@ -773,6 +834,7 @@ def disambiguate(
     fr = _check_frames(frames, L, separating_views)
     if separating_views > 0 and multi_match != "best":
         raise ValueError("separating_views needs multi_match='best'")
+    mid = _check_vote(fr, surfaces, mask_ids, L)
 
     roots = np.arange(L, dtype=np.int64)
     members_per_group: List[np.ndarray] = []
@@ -791,9 +853,16 @@ def disambiguate(
         counters = _GroupCounters()
         prepared = [_prepare(points[i]) for i in members]
         counters.empty = sum(1 for m in prepared if m.shape[0] == 0)
+        vote = None
+        if mid is not None:
+            index = {(int(f), int(m)): i for i, (f, m) in enumerate(zip(fr[members].tolist(), mid[members].tolist()))}
+
+            def vote(mine: np.ndarray, theirs: np.ndarray) -> bool:
+                return kept_apart(_evidence(prepared, fr[members], mid[members], surfaces, match_distance, mine,
+                                            theirs, index), separating_views)
         local = _group_roots(
             prepared, voxel_size, match_distance, min_matches, multi_match, query_workers, counters,
-            frames=None if fr is None else fr[members], separating_views=separating_views,
+            frames=None if fr is None else fr[members], separating_views=separating_views, vote=vote,
         )
         return local, counters
 
@@ -848,6 +917,8 @@ def rejoin_within_groups(
     max_sweeps: int = 100,
     frames: Optional[Union[Sequence[int], np.ndarray]] = None,
     separating_views: int = 0,
+    mask_ids: Optional[Union[Sequence[int], np.ndarray]] = None,
+    surfaces: Optional[Mapping[int, ViewSurface]] = None,
 ) -> np.ndarray:
     """Compare the instances of each rendered group again, all pairs, until nothing joins.
 
@@ -878,12 +949,21 @@ def rejoin_within_groups(
         frames, separating_views: as in :func:`disambiguate`: two instances that both have masks in
             ``separating_views`` views are never joined (the partner is then the best one it is not separated from,
             and a sweep's unions keep the rule for the joined sets too); 0 = off.
+        mask_ids, surfaces: with ``separating_views`` > 0, each mask's ID in its view and per view its
+            :class:`~cues3d_ns.core.view_votes.ViewSurface`: then the views vote
+            (:func:`~cues3d_ns.core.view_votes.view_evidence`, tolerance ``match_distance``), and two instances
+            are kept apart only when at least ``separating_views`` views separate them *and* more views separate
+            than join them (a table the segmenter split in a few views joins back, the views that drew it whole
+            join it; a cup on it is joined by no view).  None: the count alone.
 
     Returns:
         ``(L,)`` int64 IDs ``1..K`` in order of first appearance; instances of different groups never share one.
     """
     _check_params(voxel_size, match_distance, min_matches, "best", 1)
     fr = _check_frames(frames, len(points), separating_views)
+    mid = _check_vote(fr, surfaces, mask_ids, len(points))
+    vote = mid is not None
+    index = None if not vote else {(int(f), int(m)): i for i, (f, m) in enumerate(zip(fr.tolist(), mid.tolist()))}
     ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
     gid = np.asarray(group_ids).reshape(-1)
     if ids.shape[0] != len(points) or gid.shape[0] != len(points):
@@ -908,17 +988,25 @@ def rejoin_within_groups(
             trees = {}
             best = {}  # smaller label -> (overlap, larger label)
             views = {} if fr is None else {lab: set(fr[members[ids[members] == lab]].tolist()) for lab in clouds}
+            held = {lab: members[ids[members] == lab] for lab in clouds}
+
+            def apart(mine, theirs) -> bool:  # mask indices of two instances (or unions of them)
+                return kept_apart(_evidence(prepared, fr, mid, surfaces, match_distance, mine, theirs, index),
+                                  separating_views)
+
             for a_pos, big in enumerate(order):
                 for small in order[a_pos + 1:]:
                     if ((lo[small] >= hi[big] + match_distance).any() or (lo[big] >= hi[small] + match_distance).any()):
                         continue
-                    if fr is not None and len(views[big] & views[small]) >= separating_views:
-                        continue
+                    if not vote and fr is not None and len(views[big] & views[small]) >= separating_views:
+                        continue  # (with the vote: only once the pair passes the 3D test, below; it costs more)
                     if big not in trees:
                         trees[big] = cKDTree(clouds[big])
                     dist, _ = trees[big].query(clouds[small], k=1, distance_upper_bound=match_distance)
                     o = int(np.count_nonzero(dist < match_distance))
                     if o and (2 * o > clouds[small].shape[0] or o > min_matches):
+                        if vote and apart(held[big], held[small]):
+                            continue
                         prev = best.get(small)
                         if prev is None or o > prev[0] or (o == prev[0] and big < prev[1]):
                             best[small] = (o, big)
@@ -937,7 +1025,11 @@ def rejoin_within_groups(
                 ra, rb = find(big), find(small)
                 if ra != rb:
                     if fr is not None:  # two partners of one instance may be separated from each other
-                        if len(views[ra] & views[rb]) >= separating_views:
+                        if vote:
+                            if (ra, rb) != (big, small) and apart(held[ra], held[rb]):
+                                continue
+                            held[min(ra, rb)] = np.concatenate([held[ra], held[rb]])
+                        elif len(views[ra] & views[rb]) >= separating_views:
                             continue
                         views[min(ra, rb)] = views[ra] | views[rb]
                     parent[max(ra, rb)] = min(ra, rb)

@@ -9,9 +9,12 @@ by their M̂ ID for disambiguation.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Sequence, Tuple
+from typing import TYPE_CHECKING, Dict, List, Sequence, Tuple
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from cues3d_ns.core.view_votes import ViewSurface
 
 
 def majority_rendered_ids(mask_map: np.ndarray, rendered_ids: np.ndarray, ignore_zero: bool = False,
@@ -80,6 +83,9 @@ class MaskSet:
     """ID of the mask in that image's label map."""
     area: List[int] = field(default_factory=list)
     """Pixel count of the mask."""
+    surfaces: Dict[int, "ViewSurface"] = field(default_factory=dict)
+    """Per training image its coarse rendered surface (``core.view_votes``), for the views' vote; kept only
+    when that vote is on."""
 
     def __len__(self) -> int:
         return len(self.points)

@@ -45,6 +45,7 @@ from cues3d_ns.core.mask_extraction import (
 )
 from cues3d_ns.core.palette import colorize_ids
 from cues3d_ns.core.semantics import VoteRule, mask_classes, stuff_class_ids
+from cues3d_ns.core.view_votes import surface_cell, view_surface
 from cues3d_ns.data import input_checks
 from cues3d_ns.io import layout, safe_io
 from cues3d_ns.io.label_io import data_root, fit_to_camera, read_label_map
@@ -90,6 +91,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """The rejoin pass also joins two instances when more than this many of their points match (the tree's tau_n rule); inf = only the half-overlap rule, because the contact strip of two large touching instances -- a bed on the floor -- grows with their size (beyond the paper)."""
     separating_views: int = 0
     """Two instances that both have their own mask in this many training views are never joined by the rejoin pass, and the tree never joins two masks of one view: the segmenter drew them apart there, while 3D overlap cannot tell a cup standing on a table from the table (every cup point lies within tau_d of it); an object the segmenter split in fewer views is rejoined. 0 = off (beyond the paper; README Results)."""
+    views_vote: Literal["off", "rejoin", "tree"] = "off"
+    """With separating-views K, let the views vote instead of counting: a view where both instances have masks separates them; a view where only one has masks joins them when the other's 3D points, seen from it, lie on that mask's rendered surface (the segmenter drew one mask over both there) and separates them when they lie on another mask. Two instances stay apart when K views separate them and more separate than join, so a table the segmenter split in a few views joins back while a cup on it stays apart. 'rejoin': the rejoin pass votes; 'tree': the tree votes too (at least one view separating, more than joining), where a cup of one view and a table of another meet alone; 'off': the count (beyond the paper; README Results)."""
     rejoin_same_class: Literal["off", "stuff", "all"] = "stuff"
     """Last, compare the instances of one semantic class across rendered groups with the rejoin pass's half-overlap rule (each instance's class: the majority of its masks' classes in the scene's 2D semantic maps; skipped without semantics/ + classes.txt): joins a surface the instance field split over two slots. 'stuff': wall, floor and ceiling only (grouping ARI +13.8 / +1.1 on two captures); 'all': every class, which also joined look-alike things; 'off': the passes before (beyond the paper; README Results)."""
     instance_numbering: Literal["area", "rendered"] = "area"
@@ -267,6 +270,14 @@ class Cues3DPipeline(VanillaPipeline):
                 masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel,
                                 rendered=pixels, cluster_cell=self.config.mask_cluster_cell * scale,
                                 cluster_min_share=self.config.mask_cluster_min_share)
+                if self.config.separating_views > 0 and self.config.views_vote != "off":
+                    # Kept coarsely (a few px per cell) and from the pixels that gave points: the vote asks which
+                    # mask a point lies on, seen from this view.
+                    cell = surface_cell(height, width, self.config.phase2_pixel_stride)
+                    masks.surfaces[i] = view_surface(
+                        camera.camera_to_worlds.reshape(3, 4).detach().cpu().numpy(),
+                        [float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy")], rendered["points"],
+                        small_map, valid if pixels is None else valid & pixels, cell)
                 if i in preview:
                     lut = majority_rendered_ids(small_map, rendered["instance_id"])
                     lut = np.pad(lut, (0, max(0, int(mask_map.max(initial=0)) + 1 - len(lut))))
@@ -310,11 +321,14 @@ class Cues3DPipeline(VanillaPipeline):
         # separating-views: the tree sees the views one comparison at a time, so it keeps every two masks of one view
         # apart; the rejoin pass sees whole instances and applies the count (an object split in few views rejoins).
         k = self.config.separating_views
+        vote = self.config.views_vote
         ids = disambiguate(masks.points, groups, **units, min_matches=self.config.min_matches, frames=masks.frame,
-                           separating_views=min(k, 1))
+                           separating_views=min(k, 1), mask_ids=masks.mask_id,
+                           surfaces=masks.surfaces if vote == "tree" else None)
         if self.config.rejoin_within_groups:  # its own count rule: see rejoin_min_matches
             ids = rejoin_within_groups(masks.points, groups, ids, **units, min_matches=self.config.rejoin_min_matches,
-                                       frames=masks.frame, separating_views=k)
+                                       frames=masks.frame, separating_views=k, mask_ids=masks.mask_id,
+                                       surfaces=masks.surfaces if vote != "off" else None)
         ids = absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
                                  min_views=self.config.min_views_per_instance,
                                  unsupported=self.config.unsupported_instances)

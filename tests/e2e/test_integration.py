@@ -310,7 +310,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--phase2-pixel-stride",
                 "2", "--output", out])
     rows = json.loads(out.read_text())
-    assert len(rows) == 42 and {r["depth"] for r in rows} == {"rendered", "gt"}
+    assert len(rows) == 52 and {r["depth"] for r in rows} == {"rendered", "gt"}
     assert "10 views rendered once, phase-2 pixel stride 2;" in proc.stdout
     by = {(r["depth"], r["variant"]): r for r in rows}
     paper = by[("rendered", "paper: pairwise tree only")]
@@ -319,6 +319,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     assert ("rendered", "+ rejoin without tau_n") in by and ("rendered", "+ unsupported instances dropped") in by
     assert ("gt", "+ dominant 3D clusters, rejoin with tau_n") in by
     assert ("rendered", "default, tree without tau_n") in by
+    assert ("gt", "default + separating views 2, tree votes") in by
     # the last pass only ever joins (same points, same masks): never more instances than without it
     for depth in ("rendered", "gt"):
         for mode in ("stuff (default)", "all"):
@@ -331,6 +332,31 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     # NaN: no mask kept a point under that variant (a 7-step run's depth is no surface yet)
     assert all(r["ari"] != r["ari"] or -1 <= r["ari"] <= 1 for r in rows)
     assert sorted(p.name for p in run_dir.iterdir()) == before
+
+
+def test_phase2_keeps_view_surfaces_on_which_each_mask_lies(trained):
+    """With --pipeline.separating-views 2 --pipeline.views-vote rejoin phase 2 keeps every training view's
+    coarse surface, in the frame and camera convention of the masks' points: seen from its own view, a mask's own
+    3D points lie on its own mask there (what the vote asks of the *other* views)."""
+    import numpy as np
+
+    from cues3d_ns.core.geometry import visible_pixels
+    from cues3d_ns.runs.session import load_pipeline
+
+    run_dir, _ = trained
+    _, pipeline, _ = load_pipeline(run_dir / "config.yml", test_mode="test")
+    pipeline.config.separating_views, pipeline.config.views_vote = 2, "rejoin"
+    maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
+    masks, _ = pipeline.extract_masks(maps)
+    assert sorted(masks.surfaces) == list(range(len(maps)))
+    tol = pipeline.config.match_distance * pipeline.threshold_scale()
+    on_own, seen = 0, 0
+    for pts, frame, mid in zip(masks.points, masks.frame, masks.mask_id):
+        s = masks.surfaces[frame]
+        _, rows, cols = visible_pixels(pts, s.c2w, s.intrinsics, s.distance, tol)
+        on_own += int(np.count_nonzero(s.mask_id[rows, cols] == mid))
+        seen += int(np.count_nonzero(np.isfinite(pts).all(axis=1)))
+    assert seen and on_own >= 0.8 * seen, (on_own, seen)
 
 
 def test_ns_render_semantic_and_panoptic(trained, tmp_path):

@@ -195,6 +195,44 @@ def test_separating_views_reaches_phase_2():
     np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 2, 1, 2])
 
 
+def test_views_vote_reaches_the_tree_and_the_rejoin_pass(monkeypatch):
+    """--pipeline.views-vote (with separating-views K) hands each mask's ID and the views' surfaces that phase 2
+    kept to the rejoin pass ('rejoin') or to the tree and the rejoin pass ('tree'); off (the default), the count
+    alone: no surfaces."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from cues3d_ns.core.mask_extraction import MaskSet
+    from cues3d_ns.method import pipeline as pl
+
+    calls = {}
+
+    def spy(name):
+        fn = getattr(pl, name)
+
+        def wrapped(*args, **kwargs):
+            calls[name] = kwargs
+            return fn(*args, **kwargs)
+
+        monkeypatch.setattr(pl, name, wrapped)
+
+    spy("disambiguate")
+    spy("rejoin_within_groups")
+    config = pl.Cues3DPipelineConfig(separating_views=2)
+    assert config.views_vote == "off"
+    masks = MaskSet(points=[np.zeros((3, 3), np.float32), np.ones((3, 3), np.float32)], group_ids=[1, 1],
+                    frame=[0, 1], mask_id=[4, 5], area=[3, 3])
+    fake = SimpleNamespace(config=config, threshold_scale=lambda: 1.0)
+    expect = {"off": (None, None), "rejoin": (None, masks.surfaces), "tree": (masks.surfaces, masks.surfaces)}
+    for mode, (tree, rejoin) in expect.items():
+        config.views_vote = mode
+        pl.Cues3DPipeline.disambiguate_masks(fake, masks)
+        assert calls["disambiguate"]["surfaces"] is tree and calls["rejoin_within_groups"]["surfaces"] is rejoin
+        assert list(calls["rejoin_within_groups"]["mask_ids"]) == [4, 5]
+        assert calls["disambiguate"]["separating_views"] == 1 and calls["rejoin_within_groups"]["separating_views"] == 2
+
+
 def test_unsupported_instances_reach_phase_2(monkeypatch):
     """--pipeline.unsupported-instances picks what absorb_unsupported does with instances seen in too few views;
     dropped masks come back as ID 0, which phase 2's map rewrite leaves unlabelled."""
