@@ -85,7 +85,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -712,14 +712,17 @@ def _check_vote(fr: Optional[np.ndarray], surfaces, mask_ids, n: int) -> Optiona
     return mid
 
 
+def _mask_index(frames: np.ndarray, mask_ids: np.ndarray) -> Dict[Tuple[int, int], int]:
+    """``{(frame, mask ID): position}`` of masks given by their frames and IDs (the vote looks masks up by view)."""
+    return {(int(f), int(m)): i for i, (f, m) in enumerate(zip(frames.tolist(), mask_ids.tolist()))}
+
+
 def _evidence(prepared, frames: np.ndarray, mask_ids: np.ndarray, surfaces, tolerance: float, mine, theirs,
-              index=None):
+              index: Dict[Tuple[int, int], int]):
     """:func:`~cues3d_ns.core.view_votes.view_evidence` of two sets of masks (indices into ``prepared``);
-    ``index``: ``{(frame, mask ID): index into prepared}`` of the masks that may be looked up (None: built here)."""
+    ``index``: :func:`_mask_index` of ``frames`` / ``mask_ids``, the masks that may be looked up."""
     mine, theirs = np.asarray(mine, dtype=np.int64), np.asarray(theirs, dtype=np.int64)
     cloud = [np.concatenate([prepared[i] for i in m] or [np.zeros((0, 3))]) for m in (mine, theirs)]
-    if index is None:
-        index = {(int(f), int(m)): i for i, (f, m) in enumerate(zip(frames.tolist(), mask_ids.tolist()))}
 
     def mask_points(view: int, mask: int):
         i = index.get((view, mask))
@@ -855,7 +858,7 @@ def disambiguate(
         counters.empty = sum(1 for m in prepared if m.shape[0] == 0)
         vote = None
         if mid is not None:
-            index = {(int(f), int(m)): i for i, (f, m) in enumerate(zip(fr[members].tolist(), mid[members].tolist()))}
+            index = _mask_index(fr[members], mid[members])
 
             def vote(mine: np.ndarray, theirs: np.ndarray) -> bool:
                 return kept_apart(_evidence(prepared, fr[members], mid[members], surfaces, match_distance, mine,
@@ -963,7 +966,8 @@ def rejoin_within_groups(
     fr = _check_frames(frames, len(points), separating_views)
     mid = _check_vote(fr, surfaces, mask_ids, len(points))
     vote = mid is not None
-    index = None if not vote else {(int(f), int(m)): i for i, (f, m) in enumerate(zip(fr.tolist(), mid.tolist()))}
+    counting = fr is not None and not vote
+    index = _mask_index(fr, mid) if vote else None
     ids = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
     gid = np.asarray(group_ids).reshape(-1)
     if ids.shape[0] != len(points) or gid.shape[0] != len(points):
@@ -987,8 +991,9 @@ def rejoin_within_groups(
             hi = {lab: clouds[lab].max(axis=0) for lab in order}
             trees = {}
             best = {}  # smaller label -> (overlap, larger label)
-            views = {} if fr is None else {lab: set(fr[members[ids[members] == lab]].tolist()) for lab in clouds}
-            held = {lab: members[ids[members] == lab] for lab in clouds}
+            # Per instance: the views of its masks (the count reads them) or its masks themselves (the vote).
+            views = {lab: set(fr[members[ids[members] == lab]].tolist()) for lab in clouds} if counting else {}
+            held = {lab: members[ids[members] == lab] for lab in clouds} if vote else {}
 
             def apart(mine, theirs) -> bool:  # mask indices of two instances (or unions of them)
                 return kept_apart(_evidence(prepared, fr, mid, surfaces, match_distance, mine, theirs, index),
@@ -998,7 +1003,7 @@ def rejoin_within_groups(
                 for small in order[a_pos + 1:]:
                     if ((lo[small] >= hi[big] + match_distance).any() or (lo[big] >= hi[small] + match_distance).any()):
                         continue
-                    if not vote and fr is not None and len(views[big] & views[small]) >= separating_views:
+                    if counting and len(views[big] & views[small]) >= separating_views:
                         continue  # (with the vote: only once the pair passes the 3D test, below; it costs more)
                     if big not in trees:
                         trees[big] = cKDTree(clouds[big])
@@ -1029,9 +1034,10 @@ def rejoin_within_groups(
                             if (ra, rb) != (big, small) and apart(held[ra], held[rb]):
                                 continue
                             held[min(ra, rb)] = np.concatenate([held[ra], held[rb]])
-                        elif len(views[ra] & views[rb]) >= separating_views:
-                            continue
-                        views[min(ra, rb)] = views[ra] | views[rb]
+                        else:
+                            if len(views[ra] & views[rb]) >= separating_views:
+                                continue
+                            views[min(ra, rb)] = views[ra] | views[rb]
                     parent[max(ra, rb)] = min(ra, rb)
             lut = {lab: find(lab) for lab in clouds}
             ids[members] = [lut.get(v, v) for v in ids[members].tolist()]
