@@ -42,8 +42,7 @@ def main() -> None:
                         help="also one line per GT class of each view (needs <scene>/gt/semantic and gt/classes.json)")
     args = parser.parse_args()
 
-    from cues3d_ns.core.geometry import ray_length_per_z
-    from cues3d_ns.runs.render import camera_intrinsics
+    from cues3d_ns.core.geometry import camera_intrinsics, ray_length_per_z
     from cues3d_ns.runs.session import load_pipeline
 
     config, pipeline, _ = load_pipeline(args.load_config, test_mode="test")

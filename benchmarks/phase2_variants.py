@@ -71,9 +71,8 @@ def gt_points(camera, gt: Path, stem: str, units_per_metre: float) -> np.ndarray
 
     The depth must be registered to the colour image (``cues3d synth`` writes it so): ``main`` refuses a separate
     depth camera (``gt/depth/intrinsics.json``, as ScanNet conversions have) before anything renders."""
-    from cues3d_ns.core.geometry import ray_length_per_z
+    from cues3d_ns.core.geometry import camera_intrinsics, ray_length_per_z
     from cues3d_ns.runs.evaluate import depth_file, read_depth
-    from cues3d_ns.runs.render import camera_intrinsics
 
     path = depth_file(gt, stem)
     z = read_depth(path).astype(np.float64)

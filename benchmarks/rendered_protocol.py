@@ -40,7 +40,7 @@ def main() -> None:
 
     import cv2
 
-    from cues3d_ns.core.geometry import LabelVotes, ray_length_per_z, to_model_frame
+    from cues3d_ns.core.geometry import LabelVotes, camera_intrinsics, ray_length_per_z, to_model_frame
     from cues3d_ns.io import label_io, layout
     from cues3d_ns.io.ply import read_ply
     from cues3d_ns.runs.evaluate import (
@@ -51,7 +51,7 @@ def main() -> None:
         read_gt_instance_names,
         require_registered_depth,
     )
-    from cues3d_ns.runs.render import camera_intrinsics, dataparser_frame, render_frames
+    from cues3d_ns.runs.render import dataparser_frame, render_frames
     from cues3d_ns.runs.session import load_pipeline
 
     config, pipeline, step = load_pipeline(args.load_config, test_mode="test")

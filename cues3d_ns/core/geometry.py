@@ -12,6 +12,12 @@ from typing import Optional, Tuple
 import numpy as np
 
 
+def camera_intrinsics(camera) -> Tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) in pixels of one camera given as tensors or arrays ``fx``, ``fy``, ``cx``, ``cy`` (a nerfstudio
+    ``Cameras`` of one camera; read by attribute, so this layer needs no nerfstudio)."""
+    return tuple(float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy"))
+
+
 def to_input_frame(points_model: np.ndarray, transform: np.ndarray, scale: float) -> np.ndarray:
     """Model frame → the input data's frame and units: ``p = Rᵀ (p_model / s − t)``."""
     r, t = transform[:3, :3], transform[:3, 3]

@@ -30,6 +30,7 @@ from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_same_class, rejoin_within_groups
+from cues3d_ns.core.geometry import camera_intrinsics
 from cues3d_ns.core.grouping_metrics import grouping_scores, unlabelled_as_singletons
 from cues3d_ns.core.mask_extraction import (
     MaskSet,
@@ -276,7 +277,7 @@ class Cues3DPipeline(VanillaPipeline):
                     cell = surface_cell(height, width, self.config.phase2_pixel_stride)
                     masks.surfaces[i] = view_surface(
                         camera.camera_to_worlds.reshape(3, 4).detach().cpu().numpy(),
-                        [float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy")], rendered["points"],
+                        camera_intrinsics(camera), rendered["points"],
                         small_map, valid if pixels is None else valid & pixels, cell)
                 if i in preview:
                     lut = majority_rendered_ids(small_map, rendered["instance_id"])

@@ -15,7 +15,7 @@ from typing import Dict, Iterator, List, Literal, Optional, Tuple
 import numpy as np
 import torch
 
-from cues3d_ns.core.geometry import LabelVotes, voxel_majority
+from cues3d_ns.core.geometry import LabelVotes, camera_intrinsics, voxel_majority
 from cues3d_ns.io.progress import progress_bar
 
 
@@ -153,11 +153,6 @@ def project_labels(pipeline, points_model: np.ndarray, depth_tolerance_m: float 
         votes.add_view(points_model, cam.camera_to_worlds[0].cpu().numpy(), camera_intrinsics(cam), fr.depth,
                        fr.instance, fr.confidence, tol)
     return votes.result()
-
-
-def camera_intrinsics(camera) -> Tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) of a one-camera nerfstudio ``Cameras``, in pixels."""
-    return tuple(float(getattr(camera, k).reshape(-1)[0]) for k in ("fx", "fy", "cx", "cy"))
 
 
 def training_images(pipeline):

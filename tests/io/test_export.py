@@ -7,6 +7,7 @@ import pytest
 
 from cues3d_ns.core.geometry import (
     LabelVotes,
+    camera_intrinsics,
     instance_scores,
     ray_length_per_z,
     to_input_frame,
@@ -92,6 +93,18 @@ def test_ray_length_per_z_turns_camera_z_into_distance_along_the_ray():
     k = ray_length_per_z(3, 3, (1.0, 1.0, 1.5, 1.5))
     assert k.shape == (3, 3) and k[1, 1] == 1.0
     assert np.allclose(k[[0, 0, 2, 2], [0, 2, 0, 2]], np.sqrt(3.0)) and np.isclose(k[0, 1], np.sqrt(2.0))
+
+
+def test_camera_intrinsics_reads_one_cameras_fx_fy_cx_cy_as_floats():
+    # nerfstudio's Cameras keep each as a (1, 1) tensor; read by attribute, in the order projections take
+    from types import SimpleNamespace
+
+    import torch
+
+    cam = SimpleNamespace(fx=torch.tensor([[100.0]]), fy=torch.tensor([[90.0]]), cx=torch.tensor([[80.0]]),
+                          cy=torch.tensor([[60.0]]))
+    k = camera_intrinsics(cam)
+    assert k == (100.0, 90.0, 80.0, 60.0) and all(type(v) is float for v in k)
 
 
 def test_label_votes_take_the_majority_of_the_views_that_see_a_point():
