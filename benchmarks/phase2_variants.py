@@ -163,14 +163,18 @@ def main() -> None:
                              groups=stats["groups"], instances=stats["instances_before_cap"],
                              ari_before=g["before"]["ari"] if g else nan, ari=g["after"]["ari"] if g else nan,
                              nmi=g["after"]["nmi"] if g else nan, gt_objects=g["after"]["num_true"] if g else 0,
+                             merged_pairs=g["after"]["same_view_pairs"]["merged"] if g else 0,
+                             split_pairs=g["after"]["same_view_pairs"]["split"] if g else 0,
                              seconds=round(time.time() - t, 1)))
     print(f"\nstep {step}, {len(cache)} views rendered once, phase-2 pixel stride "
           f"{pipeline.config.phase2_pixel_stride}; GT objects: {max(r['gt_objects'] for r in rows)}")
-    print(f"{'depth':<9}| {'variant':<40}| masks | no points | groups -> instances | ARI before -> after | NMI")
+    # Same-view pairs (core.grouping_metrics.same_view_pairs): two objects in one instance / one object in two.
+    print(f"{'depth':<9}| {'variant':<40}| masks | no points | groups -> instances | ARI before -> after | NMI  | "
+          f"same-view pairs merged / split")
     for r in rows:
         print(f"{r['depth']:<9}| {r['variant']:<40}| {r['masks']:5d} | {r['masks_without_points']:9d} | "
               f"{r['groups']:6d} -> {r['instances']:9d} | {100 * r['ari_before']:10.1f} -> {100 * r['ari']:5.1f} | "
-              f"{100 * r['nmi']:.1f}")
+              f"{100 * r['nmi']:.1f} | {r['merged_pairs']:6d} / {r['split_pairs']}")
     if args.output:
         args.output.write_text(json.dumps(rows, indent=1))
 

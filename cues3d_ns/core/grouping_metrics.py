@@ -24,6 +24,7 @@ __all__ = [
     "contingency_table",
     "grouping_scores",
     "normalized_mutual_info_score",
+    "same_view_pairs",
     "unlabelled_as_singletons",
 ]
 
@@ -183,3 +184,34 @@ def unlabelled_as_singletons(pred_ids) -> np.ndarray:
     zero = np.flatnonzero(p == 0)
     p[zero] = p.max(initial=0) + 1 + np.arange(zero.shape[0])
     return p
+
+
+def _pairs_within(*keys: np.ndarray) -> int:
+    """Number of unordered pairs of rows that agree on every key."""
+    if keys[0].shape[0] == 0:
+        return 0
+    _, counts = np.unique(np.stack(keys, axis=1), axis=0, return_counts=True)
+    return int((counts * (counts - 1) // 2).sum())
+
+
+def same_view_pairs(frames, pred_ids, true_ids) -> Dict[str, int]:
+    """The grouping's errors where they are unambiguous: pairs of masks *of one view*, by ground-truth object.
+
+    One segmenter view rarely draws one object as two masks and never draws two objects as one mask, so two masks
+    of one view in one predicted instance are (mostly) a merge of two objects, and two masks of one object in two
+    instances a split.  ARI mixes both over all pairs; these counts say which it is.  Masks with predicted ID 0
+    (dropped) or true object -1 (unknown) are left out.
+
+    Returns:
+        ``merged`` (different objects, one instance), ``split`` (one object, two instances), ``kept`` (one
+        object, one instance): counts of same-view pairs.
+    """
+    f = np.asarray(frames, dtype=np.int64).reshape(-1)
+    p = np.asarray(pred_ids, dtype=np.int64).reshape(-1)
+    t = np.asarray(true_ids, dtype=np.int64).reshape(-1)
+    if not f.shape == p.shape == t.shape:
+        raise ValueError(f"got {f.shape[0]} frames, {p.shape[0]} predicted and {t.shape[0]} true ids")
+    keep = (p != 0) & (t != -1)
+    f, p, t = f[keep], p[keep], t[keep]
+    both = _pairs_within(f, p, t)
+    return {"merged": _pairs_within(f, p) - both, "split": _pairs_within(f, t) - both, "kept": both}

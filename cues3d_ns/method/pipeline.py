@@ -31,7 +31,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_same_class, rejoin_within_groups
 from cues3d_ns.core.geometry import camera_intrinsics
-from cues3d_ns.core.grouping_metrics import grouping_scores, unlabelled_as_singletons
+from cues3d_ns.core.grouping_metrics import grouping_scores, same_view_pairs, unlabelled_as_singletons
 from cues3d_ns.core.mask_extraction import (
     MaskSet,
     corrected_maps,
@@ -445,10 +445,13 @@ class Cues3DPipeline(VanillaPipeline):
         gt_maps = [fit_to_camera(read_label_map(p, "GT instance map"), *m.shape, p, "GT instance map")
                    for p, m in zip(paths, mask_maps)]
         truth = mask_gt_objects(masks, mask_maps, gt_maps)
+        frames = np.asarray(masks.frame)
         return {
             "gt_dir": str(gt_dir),
-            "before": grouping_scores(np.asarray(masks.group_ids), truth),
-            "after": grouping_scores(unlabelled_as_singletons(new_ids), truth),
+            "before": {**grouping_scores(np.asarray(masks.group_ids), truth),
+                       "same_view_pairs": same_view_pairs(frames, np.asarray(masks.group_ids), truth)},
+            "after": {**grouping_scores(unlabelled_as_singletons(new_ids), truth),
+                      "same_view_pairs": same_view_pairs(frames, new_ids, truth)},
         }
 
     def after_training(self, run_dir: Path) -> None:

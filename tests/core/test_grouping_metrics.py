@@ -10,6 +10,7 @@ from cues3d_ns.core.grouping_metrics import (
     contingency_table,
     grouping_scores,
     normalized_mutual_info_score,
+    same_view_pairs,
     unlabelled_as_singletons,
 )
 
@@ -126,3 +127,19 @@ def test_unlabelled_masks_score_as_singletons():
     assert len(set(p.tolist())) == 4 and p[2] != p[4] and p[0] == p[1] == 5
     # scored as the partition {0,1} {2} {3} {4}, not as if the two unlabelled masks formed a group
     assert grouping_scores(p, truth)["ari"] == pytest.approx(adjusted_rand_score(truth, np.array([5, 5, 8, 7, 9])))
+
+
+def test_same_view_pairs_count_merges_and_splits_inside_each_view():
+    # view 0: masks of objects 1, 2, 2, 3 predicted 7, 7, 8, 8 -> objects 1 + 2 and 2 + 3 merged, object 2 split;
+    # view 1: objects 1, 1 in instance 7 (kept), an unknown mask (-1) and a dropped one (0) that count nowhere.
+    # Pairs across views never count (object 1 in views 0 and 1 is not a pair).
+    frames = [0, 0, 0, 0, 1, 1, 1, 1]
+    pred = [7, 7, 8, 8, 7, 7, 7, 0]
+    true = [1, 2, 2, 3, 1, 1, -1, 1]
+    assert same_view_pairs(frames, pred, true) == {"merged": 2, "split": 1, "kept": 1}
+    # relabelling predicted instances or GT objects changes nothing
+    assert same_view_pairs(frames, [3, 3, 9, 9, 3, 3, 3, 0], [5, 4, 4, 6, 5, 5, -1, 5]) == {
+        "merged": 2, "split": 1, "kept": 1}
+    assert same_view_pairs([], [], []) == {"merged": 0, "split": 0, "kept": 0}
+    with pytest.raises(ValueError):
+        same_view_pairs([0], [1, 2], [1, 2])

@@ -312,6 +312,8 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     rows = json.loads(out.read_text())
     assert len(rows) == 52 and {r["depth"] for r in rows} == {"rendered", "gt"}
     assert "10 views rendered once, phase-2 pixel stride 2;" in proc.stdout
+    assert "same-view pairs merged / split" in proc.stdout
+    assert all(isinstance(r["merged_pairs"], int) and r["merged_pairs"] >= 0 and r["split_pairs"] >= 0 for r in rows)
     by = {(r["depth"], r["variant"]): r for r in rows}
     paper = by[("rendered", "paper: pairwise tree only")]
     passes = by[("rendered", "tree + rejoin + min-views 2")]
