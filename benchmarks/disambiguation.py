@@ -25,6 +25,7 @@ Usage::
 
     .venv/bin/python benchmarks/disambiguation.py                     # full scale
     .venv/bin/python benchmarks/disambiguation.py --views 60 --point-scale 0.25   # quick
+    .venv/bin/python benchmarks/disambiguation.py --skip-ref --views-vote 2       # + the views' vote's cost
 """
 
 from __future__ import annotations
@@ -227,9 +228,11 @@ def make_scene(
     points_full: float = 50e6,
     seed: int = 0,
     with_frames: bool = False,
+    with_views: bool = False,
 ):
     """Synthetic mask set.  Returns (points list, group ids, true object ids) in frame order (+ the frame of
-    each mask with ``with_frames``).
+    each mask with ``with_frames``, + each mask's (L, 3) direction towards its view and its object's (L, 3) centre
+    with ``with_views``).
 
     ``views`` scales the number of views each object is seen in (and thus the masks),
     ``point_scale`` the points per mask.  Defaults give ~13k masks and ~50M points.
@@ -323,8 +326,62 @@ def make_scene(
     tids = [records[i][1] for i in order]
     if with_frames:
         frames = np.array([records[i][0] for i in order], dtype=np.int64)
-        return pts, np.array(gids, dtype=np.int64), np.array(tids, dtype=np.int64), frames
+        out = (pts, np.array(gids, dtype=np.int64), np.array(tids, dtype=np.int64), frames)
+        if with_views:
+            dirs = np.array([records[i][2] for i in order], dtype=np.float64)
+            centres = np.array([objects[records[i][1]][3] for i in order], dtype=np.float64)
+            out += (dirs, centres)
+        return out
     return pts, np.array(gids, dtype=np.int64), np.array(tids, dtype=np.int64)
+
+
+def frame_surfaces(pts, frames, dirs, centres, size=(120, 160), focal=80.0):
+    """Per frame a :class:`~cues3d_ns.core.view_votes.ViewSurface` (what ``--pipeline.views-vote`` keeps) and each
+    mask's ID in its frame (1, 2, ... in mask order).
+
+    The synthetic masks have no shared camera: each frame's camera is put where its objects were seen from on
+    average (3 m along each mask's viewing direction), looking at their centres, a 90 degree view at 160x120
+    cells like phase 2 keeps, and its masks' points are z-buffered into it (nearest point per cell).  The generator
+    gives a frame objects from all over the room, so only ~9 % of the points fall inside their frame's view (on
+    their own mask there).  Good for the vote's cost, which is mostly projecting up to ``MAX_VOTE_POINTS`` points
+    of an instance into each view of the other (done whether or not they land in the image); a real capture's views
+    have a say on more pairs, so its share of the later steps (the k-d test of a separating mask) is larger."""
+    from cues3d_ns.core.view_votes import ViewSurface
+
+    h, w = size
+    intrinsics = (focal, focal, w / 2.0, h / 2.0)
+    mask_ids = np.zeros(len(pts), dtype=np.int64)
+    surfaces = {}
+    for f in np.unique(frames).tolist():
+        idx = np.flatnonzero(frames == f)
+        mask_ids[idx] = np.arange(1, idx.shape[0] + 1)
+        eye = (centres[idx] + 3.0 * dirs[idx]).mean(axis=0)
+        forward = centres[idx].mean(axis=0) - eye
+        forward /= max(np.linalg.norm(forward), 1e-9)
+        z = -forward  # OpenGL: the camera looks along -z
+        up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(up, z)
+        x /= np.linalg.norm(x)
+        c2w = np.concatenate([np.stack([x, np.cross(z, x), z], axis=1), eye[:, None]], axis=1)
+        p = np.concatenate([pts[i] for i in idx]).astype(np.float64)
+        owner = np.repeat(mask_ids[idx], [pts[i].shape[0] for i in idx])
+        local = (p - eye) @ c2w[:, :3]
+        depth = -local[:, 2]
+        front = depth > 1e-6
+        u = focal * local[:, 0] / np.where(front, depth, 1.0) + intrinsics[2]
+        v = -focal * local[:, 1] / np.where(front, depth, 1.0) + intrinsics[3]
+        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        keys = v[ok].astype(np.int64) * w + u[ok].astype(np.int64)
+        dist = np.linalg.norm(local[ok], axis=1)
+        order = np.lexsort((dist, keys))
+        first = order[np.unique(keys[order], return_index=True)[1]]
+        distance = np.full(h * w, np.nan, dtype=np.float32)
+        ids = np.zeros(h * w, dtype=np.int32)
+        distance[keys[first]] = dist[first]
+        ids[keys[first]] = owner[ok][first]
+        surfaces[f] = ViewSurface(c2w=c2w, intrinsics=intrinsics, distance=distance.reshape(h, w),
+                                  mask_id=ids.reshape(h, w))
+    return mask_ids, surfaces
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,11 +461,14 @@ def main(argv=None) -> int:
     ap.add_argument("--ref-groups", type=int, default=None, help="force the reference onto this many random groups")
     ap.add_argument("--skip-ref", action="store_true")
     ap.add_argument("--workers", type=int, default=-1, help="threads for the parallel run of ours (-1: all cores)")
+    ap.add_argument("--views-vote", type=int, default=0, metavar="K",
+                    help="also time --pipeline.separating-views K with --pipeline.views-vote tree / rejoin (and the "
+                         "count alone) on per-frame surfaces (frame_surfaces); 0: skip")
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
-    pts, gids, tids, frames = make_scene(args.views, args.point_scale, args.groups, args.multi_groups,
-                                         args.seen_once, seed=args.seed, with_frames=True)
+    pts, gids, tids, frames, dirs, centres = make_scene(args.views, args.point_scale, args.groups, args.multi_groups,
+                                                       args.seen_once, seed=args.seed, with_frames=True, with_views=True)
     n_pts = sum(p.shape[0] for p in pts)
     print(f"scene: {len(pts)} masks, {n_pts / 1e6:.1f}M points, {len(np.unique(gids))} groups, "
           f"{len(np.unique(tids))} objects, {args.views} views (built in {time.perf_counter() - t0:.1f}s)")
@@ -440,6 +500,22 @@ def main(argv=None) -> int:
     sc_drop = grouping_scores(unlabelled_as_singletons(dropped), tids)
     sc_drop["num_pred"] = int(np.unique(dropped[dropped > 0]).shape[0])  # instances, not the singletons
     rows.append(("+ absorb_unsupported drop", "full", None, None, sc_drop))
+    if args.views_vote > 0:
+        k = args.views_vote
+        t = time.perf_counter()
+        mids, surfaces = frame_surfaces(pts, frames, dirs, centres)
+        print(f"surfaces: {len(surfaces)} views at 160x120 cells in {time.perf_counter() - t:.1f}s")
+        # As Cues3DPipeline.disambiguate_masks passes them: the tree keeps two masks of one view apart (K = 1),
+        # the rejoin pass counts (or votes over) K views.
+        tree_count, count = dict(frames=frames, separating_views=min(k, 1)), dict(frames=frames, separating_views=k)
+        tree_vote, vote = (dict(c, mask_ids=mids, surfaces=surfaces) for c in (tree_count, count))
+        for name, tree_kw, rejoin_kw in ((f"count K={k}", tree_count, count),
+                                         (f"rejoin votes K={k}", tree_count, vote),
+                                         (f"tree votes K={k}", tree_vote, vote)):
+            tree, t_tree, m_tree = _run(disambiguate, pts, gids, workers=args.workers, **tree_kw)
+            rows.append((f"ours, {name}", "full", t_tree, m_tree, grouping_scores(tree, tids)))
+            joined, t_join, m_join = _run(rejoin_within_groups, pts, gids, tree, **rejoin_kw)
+            rows.append((f"+ rejoin, {name}", "full", t_join, m_join, grouping_scores(joined, tids)))
 
     if not args.skip_ref:
         # Estimate the reference cost on 5 % of the groups unless a subset size is forced.
@@ -481,7 +557,7 @@ def main(argv=None) -> int:
             t_ref_full = t_ref * t_ours / t_os
             rows.append(("reference (extrapolated)", "full, est.", t_ref_full, None, None))
 
-    head = (f"{'implementation':<26}{'input':<34}{'wall s':>9}{'cpu s':>9}{'peak MiB':>10}"
+    head = (f"{'implementation':<30}{'input':<34}{'wall s':>9}{'cpu s':>9}{'peak MiB':>10}"
             f"{'instances':>10}{'ARI':>8}{'NMI':>8}")
     print()
     print(head)
@@ -491,9 +567,9 @@ def main(argv=None) -> int:
         ts += f"{_CPU[t]:9.2f}" if t in _CPU else f"{'-':>9}"
         ms = f"{m:10.0f}" if m is not None else f"{'-':>10}"
         if sc is None:
-            print(f"{name:<26}{where:<34}{ts}{ms}{'-':>10}{'-':>8}{'-':>8}")
+            print(f"{name:<30}{where:<34}{ts}{ms}{'-':>10}{'-':>8}{'-':>8}")
         else:
-            print(f"{name:<26}{where:<34}{ts}{ms}{sc['num_pred']:>10}{sc['ari']:8.4f}{sc['nmi']:8.4f}")
+            print(f"{name:<30}{where:<34}{ts}{ms}{sc['num_pred']:>10}{sc['ari']:8.4f}{sc['nmi']:8.4f}")
     if not args.skip_ref:
         t_r = [r for r in rows if r[0] == "reference"][0][2]
         t_o = [r for r in rows if r[0] == "ours (1 thread)" and r[1] == scope][0][2]

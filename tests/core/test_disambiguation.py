@@ -297,6 +297,37 @@ def test_matches_the_straightforward_reference():
     assert len(set(ours.tolist())) > len(set(gids.tolist()))  # something was split
 
 
+def test_benchmark_surfaces_hold_each_masks_points_on_its_own_mask():
+    """benchmarks/disambiguation.py --views-vote times the vote on per-frame surfaces it z-buffers itself: they must
+    be in the masks' frame and camera convention (seen from its view, a mask's visible points lie on its own mask),
+    and the vote must then leave the benchmark's far-apart look-alikes as the tree alone groups them."""
+    import importlib.util
+    import pathlib
+
+    from cues3d_ns.core.geometry import visible_pixels
+
+    path = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "disambiguation.py"
+    spec = importlib.util.spec_from_file_location("_bench_disambiguation", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    pts, gids, _, frames, dirs, centres = bench.make_scene(views=12, point_scale=0.01, groups=12, multi_groups=6,
+                                                           seen_once=6, seed=3, with_frames=True, with_views=True)
+    mids, surfaces = bench.frame_surfaces(pts, frames, dirs, centres)
+    assert set(surfaces) == set(frames.tolist()) and mids.min() == 1
+    own = seen = 0
+    for i, p in enumerate(pts):
+        s = surfaces[int(frames[i])]
+        _, rows, cols = visible_pixels(p, s.c2w, s.intrinsics, s.distance, 0.075)
+        own += int(np.count_nonzero(s.mask_id[rows, cols] == mids[i]))
+        seen += rows.shape[0]
+    # the frames' masks are scattered over the room (no one camera sees them all): ~9 % of the points lie in
+    # their frame's view, and those on their own mask
+    assert seen > 0.05 * sum(p.shape[0] for p in pts) and own > 0.95 * seen
+    tree = disambiguate(pts, gids)
+    voted = disambiguate(pts, gids, frames=frames, separating_views=1, mask_ids=mids, surfaces=surfaces)
+    assert voted.tolist() == tree.tolist()
+
+
 def test_many_huge_sparse_grids_fall_back_to_rows():
     # 1400 two-point masks whose grids each hold ~3e15 cells: (mask, cell) sort keys would
     # overflow int64 for the chunk, so the row path runs.  Identical masks: one object.
