@@ -346,7 +346,7 @@ def frame_surfaces(pts, frames, dirs, centres, size=(120, 160), focal=80.0):
     their own mask there).  Good for the vote's cost, which is mostly projecting up to ``MAX_VOTE_POINTS`` points
     of an instance into each view of the other (done whether or not they land in the image); a real capture's views
     have a say on more pairs, so its share of the later steps (the k-d test of a separating mask) is larger."""
-    from cues3d_ns.core.view_votes import ViewSurface
+    from cues3d_ns.core.view_votes import points_surface
 
     h, w = size
     intrinsics = (focal, focal, w / 2.0, h / 2.0)
@@ -363,24 +363,9 @@ def frame_surfaces(pts, frames, dirs, centres, size=(120, 160), focal=80.0):
         x = np.cross(up, z)
         x /= np.linalg.norm(x)
         c2w = np.concatenate([np.stack([x, np.cross(z, x), z], axis=1), eye[:, None]], axis=1)
-        p = np.concatenate([pts[i] for i in idx]).astype(np.float64)
+        p = np.concatenate([pts[i] for i in idx])
         owner = np.repeat(mask_ids[idx], [pts[i].shape[0] for i in idx])
-        local = (p - eye) @ c2w[:, :3]
-        depth = -local[:, 2]
-        front = depth > 1e-6
-        u = focal * local[:, 0] / np.where(front, depth, 1.0) + intrinsics[2]
-        v = -focal * local[:, 1] / np.where(front, depth, 1.0) + intrinsics[3]
-        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        keys = v[ok].astype(np.int64) * w + u[ok].astype(np.int64)
-        dist = np.linalg.norm(local[ok], axis=1)
-        order = np.lexsort((dist, keys))
-        first = order[np.unique(keys[order], return_index=True)[1]]
-        distance = np.full(h * w, np.nan, dtype=np.float32)
-        ids = np.zeros(h * w, dtype=np.int32)
-        distance[keys[first]] = dist[first]
-        ids[keys[first]] = owner[ok][first]
-        surfaces[f] = ViewSurface(c2w=c2w, intrinsics=intrinsics, distance=distance.reshape(h, w),
-                                  mask_id=ids.reshape(h, w))
+        surfaces[f] = points_surface(c2w, intrinsics, p, owner, h, w)
     return mask_ids, surfaces
 
 

@@ -47,6 +47,30 @@ def voxel_majority(points: np.ndarray, labels: np.ndarray, voxel_size: float, *e
     return mean, majority, means
 
 
+def project_points(points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float, float, float, float],
+                   height: int, width: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pinhole projection: (point index, row, column, distance along the ray) of the points inside the image.
+
+    Args:
+        points: (N, 3) points in the frame of ``c2w``.
+        c2w: nerfstudio's (3, 4) camera-to-world (OpenGL: x right, y up, looking along -z).
+        intrinsics: (fx, fy, cx, cy) in pixels.
+        height, width: image size in pixels; a point is kept when it is in front of the camera and its pixel lies
+            inside.
+    """
+    fx, fy, cx, cy = intrinsics
+    r, t = c2w[:3, :3].astype(np.float64), c2w[:3, 3].astype(np.float64)
+    local = (points.astype(np.float64) - t) @ r
+    z = -local[:, 2]
+    front = z > 1e-6
+    safe_z = np.where(front, z, 1.0)
+    u = fx * local[:, 0] / safe_z + cx
+    v = -fy * local[:, 1] / safe_z + cy
+    inside = front & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    idx = np.nonzero(inside)[0]
+    return idx, v[idx].astype(np.int64), u[idx].astype(np.int64), np.linalg.norm(local[idx], axis=1)
+
+
 def visible_pixels(points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float, float, float, float],
                    depth: np.ndarray, tolerance: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which points a pinhole view sees, and at which pixel: (point index, row, column) arrays.
@@ -61,19 +85,7 @@ def visible_pixels(points: np.ndarray, c2w: np.ndarray, intrinsics: Tuple[float,
         depth: (H, W) rendered distance along each pixel's unit ray (not z-depth).
         tolerance: largest allowed difference between a point's distance and the rendered depth, same units.
     """
-    fx, fy, cx, cy = intrinsics
-    r, t = c2w[:3, :3].astype(np.float64), c2w[:3, 3].astype(np.float64)
-    local = (points.astype(np.float64) - t) @ r
-    z = -local[:, 2]
-    front = z > 1e-6
-    safe_z = np.where(front, z, 1.0)
-    u = fx * local[:, 0] / safe_z + cx
-    v = -fy * local[:, 1] / safe_z + cy
-    h, w = depth.shape
-    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    idx = np.nonzero(inside)[0]
-    ui, vi = u[idx].astype(np.int64), v[idx].astype(np.int64)
-    dist = np.linalg.norm(local[idx], axis=1)
+    idx, vi, ui, dist = project_points(points, c2w, intrinsics, *depth.shape)
     seen = np.abs(dist - depth[vi, ui]) < tolerance
     return idx[seen], vi[seen], ui[seen]
 

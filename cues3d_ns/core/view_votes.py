@@ -23,7 +23,7 @@ from typing import Callable, Dict, Iterable, Mapping, NamedTuple, Optional, Sequ
 import numpy as np
 from scipy.spatial import cKDTree
 
-from cues3d_ns.core.geometry import visible_pixels
+from cues3d_ns.core.geometry import project_points, visible_pixels
 
 __all__ = ["ViewSurface", "kept_apart", "masks_by_view", "surface_cell", "view_evidence", "view_surface"]
 
@@ -54,6 +54,18 @@ def surface_cell(height: int, width: int, stride: int = 1) -> int:
     return max(1, int(stride), math.ceil(max(height, width) / MAX_SURFACE_SIDE))
 
 
+def _nearest_per_cell(keys: np.ndarray, dist: np.ndarray, ids: np.ndarray, height: int,
+                      width: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Z-buffer: per cell of an (height, width) grid the distance and ID of its nearest entry (NaN / 0: none)."""
+    order = np.lexsort((dist, keys))  # per cell, nearest first
+    first = order[np.unique(keys[order], return_index=True)[1]]
+    distance = np.full(height * width, np.nan, dtype=np.float32)
+    mask_id = np.zeros(height * width, dtype=np.int32)
+    distance[keys[first]] = dist[first]
+    mask_id[keys[first]] = ids[first]
+    return distance.reshape(height, width), mask_id.reshape(height, width)
+
+
 def view_surface(c2w: np.ndarray, intrinsics: Sequence[float], points: np.ndarray, mask_map: np.ndarray,
                  valid: np.ndarray, cell: int) -> ViewSurface:
     """Coarse surface of one view from its back-projected mask pixels.
@@ -75,16 +87,29 @@ def view_surface(c2w: np.ndarray, intrinsics: Sequence[float], points: np.ndarra
     dist = np.linalg.norm(points[rows, cols].astype(np.float64) - c2w[:, 3], axis=1)
     ok = np.isfinite(dist)
     rows, cols, dist = rows[ok], cols[ok], dist[ok]
-    keys = (rows // cell) * w + cols // cell
-    order = np.lexsort((dist, keys))  # per cell, nearest first
-    first = order[np.unique(keys[order], return_index=True)[1]]
-    distance = np.full(h * w, np.nan, dtype=np.float32)
-    ids = np.zeros(h * w, dtype=np.int32)
-    distance[keys[first]] = dist[first]
-    ids[keys[first]] = mask_map[rows[first], cols[first]]
+    distance, ids = _nearest_per_cell((rows // cell) * w + cols // cell, dist, mask_map[rows, cols], h, w)
     fx, fy, cx, cy = (float(v) for v in intrinsics)
-    return ViewSurface(c2w=c2w, intrinsics=(fx / cell, fy / cell, cx / cell, cy / cell),
-                       distance=distance.reshape(h, w), mask_id=ids.reshape(h, w))
+    return ViewSurface(c2w=c2w, intrinsics=(fx / cell, fy / cell, cx / cell, cy / cell), distance=distance,
+                       mask_id=ids)
+
+
+def points_surface(c2w: np.ndarray, intrinsics: Sequence[float], points: np.ndarray, mask_ids: np.ndarray,
+                   height: int, width: int) -> ViewSurface:
+    """The :class:`ViewSurface` a view of labelled 3D points draws: per pixel the nearest point inside the image.
+
+    For views that were never rendered (a benchmark's synthetic masks): each cell is one pixel of ``intrinsics``.
+
+    Args:
+        c2w: (3, 4) camera-to-world of the view.
+        intrinsics: (fx, fy, cx, cy) in pixels.
+        points: (N, 3) points, same frame as ``c2w``.
+        mask_ids: (N,) mask ID of each point (> 0).
+        height, width: image size in pixels.
+    """
+    c2w = np.asarray(c2w, dtype=np.float64)[:3, :4]
+    idx, rows, cols, dist = project_points(points, c2w, tuple(float(v) for v in intrinsics), height, width)
+    distance, ids = _nearest_per_cell(rows * width + cols, dist, np.asarray(mask_ids)[idx], height, width)
+    return ViewSurface(c2w=c2w, intrinsics=tuple(float(v) for v in intrinsics), distance=distance, mask_id=ids)
 
 
 def _subset(points: np.ndarray) -> np.ndarray:

@@ -445,11 +445,10 @@ class Cues3DPipeline(VanillaPipeline):
         gt_maps = [fit_to_camera(read_label_map(p, "GT instance map"), *m.shape, p, "GT instance map")
                    for p, m in zip(paths, mask_maps)]
         truth = mask_gt_objects(masks, mask_maps, gt_maps)
-        frames = np.asarray(masks.frame)
+        frames, rendered = np.asarray(masks.frame), np.asarray(masks.group_ids)
         return {
             "gt_dir": str(gt_dir),
-            "before": {**grouping_scores(np.asarray(masks.group_ids), truth),
-                       "same_view_pairs": same_view_pairs(frames, np.asarray(masks.group_ids), truth)},
+            "before": {**grouping_scores(rendered, truth), "same_view_pairs": same_view_pairs(frames, rendered, truth)},
             "after": {**grouping_scores(unlabelled_as_singletons(new_ids), truth),
                       "same_view_pairs": same_view_pairs(frames, new_ids, truth)},
         }

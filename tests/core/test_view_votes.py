@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 
 from cues3d_ns.core.disambiguation import disambiguate, rejoin_within_groups
-from cues3d_ns.core.view_votes import ViewSurface, kept_apart, masks_by_view, surface_cell, view_evidence, view_surface
+from cues3d_ns.core.view_votes import (
+    ViewSurface,
+    kept_apart,
+    masks_by_view,
+    points_surface,
+    surface_cell,
+    view_evidence,
+    view_surface,
+)
 
 V, TAU_D, TAU_N = 0.05, 0.075, 50  # the paper's settings
 H = W = 96
@@ -192,3 +200,22 @@ def test_vote_needs_mask_ids():
         rejoin_within_groups(points, groups, ids, V, TAU_D, mask_ids=mask_ids, surfaces=surfaces),
         rejoin_within_groups(points, groups, ids, V, TAU_D))
     assert isinstance(next(iter(surfaces.values())), ViewSurface)
+
+
+def test_points_surface_is_the_z_buffer_that_view_surface_keeps_of_a_rendered_view():
+    # Labelled 3D points straight into a view (a benchmark's views were never rendered) must give the surface that
+    # phase 2 keeps of the same points rendered there: per pixel the nearest point's distance and mask ID.
+    rng = np.random.default_rng(3)
+    table = np.column_stack([rng.uniform(0, 1, (40000, 2)), np.full(40000, 0.7)])
+    box = np.column_stack([rng.uniform(0.4, 0.6, (8000, 2)), np.full(8000, 0.9)])  # hides the table below it
+    behind = np.array([[0.5, 0.5, 3.0]])  # above the camera's eye: behind it, dropped
+    c2w = look_at((0.5, -0.6, 1.6))
+    pts, ids, seen = splat(c2w, [(table, 1), (box, 2)])
+    rendered = view_surface(c2w, INTRINSICS, pts, ids, seen, cell=1)
+    drawn = points_surface(c2w, INTRINSICS, np.concatenate([table, box, behind]),
+                           np.concatenate([np.full(len(table), 1), np.full(len(box), 2), [3]]), H, W)
+    assert drawn.intrinsics == rendered.intrinsics
+    np.testing.assert_array_equal(np.isnan(drawn.distance), np.isnan(rendered.distance))
+    np.testing.assert_allclose(drawn.distance, rendered.distance, atol=1e-6, equal_nan=True)
+    np.testing.assert_array_equal(drawn.mask_id, rendered.mask_id)
+    assert (drawn.mask_id == 2).sum() > 100 and (drawn.mask_id == 1).sum() > 100 and not (drawn.mask_id == 3).any()
