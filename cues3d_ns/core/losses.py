@@ -137,3 +137,21 @@ def instance_cross_entropy(logits: torch.Tensor, labels: torch.Tensor, balance: 
     _, inverse, counts = torch.unique(labels, return_inverse=True, return_counts=True)
     weights = counts[inverse].to(per_ray.dtype).pow(-balance)
     return (weights * per_ray).sum() / weights.sum()
+
+
+def logit_decay(logits: torch.Tensor) -> torch.Tensor:
+    """Mean squared rendered instance logit, ``mean(z^2)`` over rays and slots: a bound on the logit scale.
+
+    Neither instance loss bounds it, and in the field (shared hash grid and MLP, not free logits) it grows: on the
+    tabletop room the step-999 gap between the two best slots had a 90th percentile of 11 nats on the run that
+    grouped best and 19-12,000 on the runs that grouped worst. Past ~18 nats the softmax is exactly 0/1 in float32:
+    a ray stuck on the wrong slot gets no gradient from the Hungarian loss at all (its BCE is DM-NeRF's
+    ``log(p + 1e-8)``, its soft IoU goes through the saturated softmax), and phase 3 starts from a cross-entropy in
+    the thousands. Penalising ``z^2`` pulls every slot towards 0, most where the instance losses have nothing left
+    to say, so saturated rays come back to where the instance losses can move them. Softmax-invariant shifts are
+    penalised too, which is harmless: the mean logit carries no information.
+
+    Args:
+        logits: (num_rays, U) rendered instance logits.
+    """
+    return logits.float().pow(2).mean()

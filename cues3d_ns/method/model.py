@@ -28,7 +28,7 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 
-from cues3d_ns.core.losses import hungarian_instance_loss, instance_cross_entropy
+from cues3d_ns.core.losses import hungarian_instance_loss, instance_cross_entropy, logit_decay
 from cues3d_ns.core.palette import instance_palette
 from cues3d_ns.method.encodings import FastHashEncoding
 from cues3d_ns.method.instance_field import InstanceField
@@ -115,6 +115,8 @@ class Cues3DModelConfig(NerfactoModelConfig):
     """Weight of the phase-1 term pushing unmatched slots to zero probability (DM-NeRF)."""
     cross_entropy_loss_mult: float = 1.0
     """Weight of the phase-3 instance cross-entropy."""
+    instance_logit_decay: float = 0.0
+    """Weight of mean(z^2) over the rendered instance logits of every instance batch (both phases): bounds their scale."""
     cross_entropy_balance: float = 0.0
     """Phase 3: weight each ray by (its ID's rays in the batch)^-b; 1 = every instance of the batch counts equally, 0 = plain mean (paper)."""
     output_instance_logits: bool = False
@@ -451,6 +453,7 @@ class Cues3DModel(NerfactoModel):
                     keep = labels > 0
                     acc = (logits.argmax(-1)[keep] == labels[keep]).float().mean() if keep.any() else torch.tensor(0.0)
                     metrics["instance_ray_accuracy"] = acc
+            metrics["instance_logit_sq"] = logit_decay(logits)
         return metrics
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None):
@@ -460,6 +463,8 @@ class Cues3DModel(NerfactoModel):
                 loss_dict["instance_hungarian_loss"] = self.config.hungarian_loss_mult * metrics_dict["instance_hungarian"]
             if "instance_ce" in metrics_dict:
                 loss_dict["instance_ce_loss"] = self.config.cross_entropy_loss_mult * metrics_dict["instance_ce"]
+            if "instance_logit_sq" in metrics_dict and self.config.instance_logit_decay > 0:
+                loss_dict["instance_logit_decay_loss"] = self.config.instance_logit_decay * metrics_dict["instance_logit_sq"]
         return loss_dict
 
     def get_image_metrics_and_images(

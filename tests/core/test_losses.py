@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cues3d_ns.core.losses import hungarian_costs, hungarian_instance_loss, instance_cross_entropy
+from cues3d_ns.core.losses import hungarian_costs, hungarian_instance_loss, instance_cross_entropy, logit_decay
 
 
 def _batch(num_rays=256, num_slots=20, num_masks=5, seed=0):
@@ -113,3 +113,33 @@ def test_cross_entropy_balance_counts_every_instance_equally():
     assert instance_cross_entropy(logits[:, [0, 2, 1, 3]], torch.tensor([2] * 6 + [1, 1, 0]), 1.0).item() == \
         pytest.approx(balanced.item(), rel=1e-6)
     assert instance_cross_entropy(logits[:6], labels[:6], 1.0).item() == pytest.approx(small_right, rel=1e-5)
+
+
+def test_logit_decay_revives_rays_that_saturated_logits_left_without_gradient():
+    assert float(logit_decay(torch.tensor([[1.0, -3.0], [0.0, 2.0]]))) == pytest.approx((1 + 9 + 0 + 4) / 4)
+
+    # Three of mask 1's rays are on slot 1, the fourth sits on slot 5 with a 60-nat gap (the p90 gap of a
+    # machine-seed-1 run at step 999). Matching gives mask 1 slot 1, where that ray's probability is 0 in float32,
+    # so the Hungarian loss gives it no gradient at all and it stays wrong forever. The decay pulls its gap down
+    # until the Hungarian loss can move it onto its mask's slot.
+    labels = torch.tensor([1, 1, 1, 1, 2, 2])
+    start = torch.zeros(6, 20)
+    start[[0, 2, 3], 1] = 8.0
+    start[[4, 5], 2] = 8.0
+    start[1, 5] = 60.0
+
+    logits = start.clone().requires_grad_(True)
+    hungarian_instance_loss(logits, labels)["loss"].backward()
+    assert float(logits.grad[1].abs().max()) < 1e-12
+
+    def slot_of_stuck_ray(weight: float) -> int:
+        logits = start.clone().requires_grad_(True)
+        opt = torch.optim.Adam([logits], lr=0.05)
+        for _ in range(1000):
+            opt.zero_grad()
+            (hungarian_instance_loss(logits, labels)["loss"] + weight * logit_decay(logits)).backward()
+            opt.step()
+        return int(logits[1].argmax())
+
+    assert slot_of_stuck_ray(0.0) == 5
+    assert slot_of_stuck_ray(1e-3) == 1

@@ -265,6 +265,22 @@ def test_depth_error_benchmark_prints_its_table(trained):
     assert re.search(r"^\s+wall \|", proc.stdout, re.M)  # per-class lines (the room always shows a wall)
 
 
+def test_logit_scale_benchmark_prints_its_table(trained):
+    """The README's `python benchmarks/logit_scale.py --load-config RUN/config.yml --every 5` on the tiny run: one
+    row per 5th training view and a pooled row; the top-2 gap's median is at most its 90th percentile, and the
+    largest |logit| bounds both."""
+    run_dir, _ = trained
+    script = Path(__file__).parents[2] / "benchmarks" / "logit_scale.py"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--every", "5"])
+    rows = [line.split("|") for line in proc.stdout.splitlines() if re.match(r"\s*(frame_\d+|all pixels) \|", line)]
+    assert len(rows) == 3  # views 0 and 5 of the 10 training frames, then all pixels
+    for row in rows:
+        pixels, largest, median, p90 = int(row[1]), float(row[2]), float(row[3]), float(row[4])
+        assert pixels > 0 and 0.0 <= median <= p90 <= 2 * largest + 0.1
+        assert 0.0 <= float(row[5].strip(" %")) <= 100.0
+    assert int(rows[2][1]) == int(rows[0][1]) + int(rows[1][1])
+
+
 def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
     """The README's `python benchmarks/rendered_protocol.py --load-config RUN/config.yml --per-object` on the tiny
     run: the four label/depth rows in order, AP <= AP50 <= AP25, and a per-object table."""
