@@ -5,11 +5,11 @@
 Nothing in the instance losses bounds the logits' scale unless ``--pipeline.model.instance-logit-decay`` is set.
 Past ~18 nats between the two best slots the softmax is exactly 0 / 1 in float32, and a ray stuck on the wrong
 slot gets no gradient from phase 1's Hungarian loss at all (``cues3d_ns.core.losses.logit_decay``); phase 3 then
-starts from a cross-entropy in the thousands. Over the pixels phase 2 back-projects (accumulation at least
-``--pipeline.min-accumulation``) this prints the largest |logit|, the median and 90th percentile of the gap between
-the two best slots, and the share of (pixel, slot) pairs whose probability is below 1e-8. On the tabletop room at
-step 999 the 90th-percentile gap was 11 nats on the run that grouped best, 19-52 on machine seed 1 and thousands on
-the run whose phase 1 collapsed (README, "A bound on the instance logits").
+starts from a cross-entropy of 34 to 51,464 (sessions 17-18). Over the pixels phase 2 back-projects (accumulation
+at least ``--pipeline.min-accumulation``) this prints the largest |logit|, the median and 90th percentile of the
+gap between the two best slots, and the share of (pixel, slot) pairs whose probability is below 1e-8. On the
+tabletop room at step 999 the pooled 90th-percentile gap was 11 nats on the run that grouped best, 40 on machine
+seed 1 and 10,245 on the run whose phase 1 collapsed (README, "A bound on the instance logits").
 """
 
 from __future__ import annotations

@@ -144,12 +144,14 @@ def logit_decay(logits: torch.Tensor) -> torch.Tensor:
 
     Neither instance loss bounds it, and in the field (shared hash grid and MLP, not free logits) it grows: on the
     tabletop room the step-999 gap between the two best slots had a 90th percentile of 11 nats on the run that
-    grouped best and 19-12,000 on the runs that grouped worst. Past ~18 nats the softmax is exactly 0/1 in float32:
-    a ray stuck on the wrong slot gets no gradient from the Hungarian loss at all (its BCE is DM-NeRF's
-    ``log(p + 1e-8)``, its soft IoU goes through the saturated softmax), and phase 3 starts from a cross-entropy in
-    the thousands. Penalising ``z^2`` pulls every slot towards 0, most where the instance losses have nothing left
-    to say, so saturated rays come back to where the instance losses can move them. Softmax-invariant shifts are
-    penalised too, which is harmless: the mean logit carries no information.
+    grouped best, 40 on another training seed and 10,245 on a run whose phase 1 collapsed. Past ~18 nats the
+    softmax is exactly 0/1 in float32: a ray stuck on the wrong slot gets no gradient from the Hungarian loss at all
+    (its BCE is DM-NeRF's ``log(p + 1e-8)``, its soft IoU goes through the saturated softmax), and phase 3 starts
+    from a cross-entropy of 34 to 51,464 (sessions 17-18). Penalising ``z^2`` pulls every slot towards 0, most where the
+    instance losses have nothing left to say, so saturated rays come back to where the instance losses can move
+    them. Softmax-invariant shifts are penalised too, which is harmless: the mean logit carries no information.
+    Measured on the tabletop room (README, "A bound on the instance logits"): it bounds the scale as meant, helps one
+    training seed and hurts another, so its weight defaults to 0.
 
     Args:
         logits: (num_rays, U) rendered instance logits.

@@ -25,7 +25,8 @@ from scipy.spatial import cKDTree
 
 from cues3d_ns.core.geometry import project_points, visible_pixels
 
-__all__ = ["ViewSurface", "kept_apart", "masks_by_view", "surface_cell", "view_evidence", "view_surface"]
+__all__ = ["ViewSurface", "kept_apart", "masks_by_view", "points_surface", "surface_cell", "view_evidence",
+           "view_surface"]
 
 MAX_SURFACE_SIDE = 160
 """Longest side of a :class:`ViewSurface` grid (cells of several pixels above it)."""
