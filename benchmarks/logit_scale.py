@@ -20,7 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-DEAD_PROBABILITY = 1e-8  # DM-NeRF's epsilon in the Hungarian BCE: below it a slot's log-probability is flat
+
+def _columns(gap: np.ndarray, largest: float, dead_share: float) -> str:
+    """The table's columns after the view name: pixels, largest |logit|, top-2 gap median / 90th pct, dead share."""
+    return (f"{gap.shape[0]:6d} | {largest:12.0f} | {np.median(gap):16.1f} | {np.quantile(gap, 0.9):18.1f} | "
+            f"{dead_share:19.0%}")
 
 
 def main() -> None:
@@ -30,6 +34,8 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=0, help="use every N-th training view instead of --views")
     args = parser.parse_args()
 
+    # DM-NeRF's epsilon in the Hungarian BCE: a slot below it has a flat log-probability there.
+    from cues3d_ns.core.losses import EPS_LOG
     from cues3d_ns.runs.session import load_pipeline
 
     _, pipeline, _ = load_pipeline(args.load_config, test_mode="test")
@@ -37,7 +43,7 @@ def main() -> None:
     floor = pipeline.config.min_accumulation
     dataset = pipeline.datamanager.train_dataset
     names = dataset._dataparser_outputs.image_filenames
-    print(f"{'view':>12} | pixels | max |logit| | top-2 gap median | top-2 gap 90th pct | slots with p < 1e-8")
+    print(f"{'view':>12} | pixels | max |logit| | top-2 gap median | top-2 gap 90th pct | slots with p < {EPS_LOG:g}")
     print("-" * 96)
     views = range(0, len(names), args.every) if args.every > 0 else args.views
     pooled_gap, pooled_max, pooled_dead, pooled_pairs = [], 0.0, 0, 0
@@ -52,18 +58,15 @@ def main() -> None:
         top2 = logits.topk(2, dim=-1).values
         gap = (top2[:, 0] - top2[:, 1]).cpu().numpy()
         largest = float(logits.abs().max())
-        dead = int((torch.softmax(logits, dim=-1) < DEAD_PROBABILITY).sum())
+        dead = int((torch.softmax(logits, dim=-1) < EPS_LOG).sum())
         pooled_gap.append(gap)
         pooled_max = max(pooled_max, largest)
         pooled_dead += dead
         pooled_pairs += logits.numel()
-        print(f"{Path(names[i]).stem:>12} | {gap.shape[0]:6d} | {largest:12.0f} | {np.median(gap):16.1f} | "
-              f"{np.quantile(gap, 0.9):18.1f} | {dead / logits.numel():19.0%}")
+        print(f"{Path(names[i]).stem:>12} | {_columns(gap, largest, dead / logits.numel())}")
     if pooled_gap:
-        gap = np.concatenate(pooled_gap)
         print("-" * 96)
-        print(f"{'all pixels':>12} | {gap.shape[0]:6d} | {pooled_max:12.0f} | {np.median(gap):16.1f} | "
-              f"{np.quantile(gap, 0.9):18.1f} | {pooled_dead / pooled_pairs:19.0%}")
+        print(f"{'all pixels':>12} | {_columns(np.concatenate(pooled_gap), pooled_max, pooled_dead / pooled_pairs)}")
 
 
 if __name__ == "__main__":

@@ -108,9 +108,10 @@ def points_surface(c2w: np.ndarray, intrinsics: Sequence[float], points: np.ndar
         height, width: image size in pixels.
     """
     c2w = np.asarray(c2w, dtype=np.float64)[:3, :4]
-    idx, rows, cols, dist = project_points(points, c2w, tuple(float(v) for v in intrinsics), height, width)
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    idx, rows, cols, dist = project_points(points, c2w, (fx, fy, cx, cy), height, width)
     distance, ids = _nearest_per_cell(rows * width + cols, dist, np.asarray(mask_ids)[idx], height, width)
-    return ViewSurface(c2w=c2w, intrinsics=tuple(float(v) for v in intrinsics), distance=distance, mask_id=ids)
+    return ViewSurface(c2w=c2w, intrinsics=(fx, fy, cx, cy), distance=distance, mask_id=ids)
 
 
 def _subset(points: np.ndarray) -> np.ndarray:
