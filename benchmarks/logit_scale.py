@@ -2,7 +2,8 @@
 
     python benchmarks/logit_scale.py --load-config RUN/config.yml [--views 0 25 50 | --every 5]
 
-Nothing in the instance losses bounds the logits' scale unless ``--pipeline.model.instance-logit-decay`` is set.
+Only ``--pipeline.model.instance-logit-decay`` (10⁻³ by default since session 20; 0 = the paper's loss) bounds the
+logits' scale.
 Past ~18 nats between the two best slots the softmax is exactly 0 / 1 in float32, and a ray stuck on the wrong
 slot gets no gradient from phase 1's Hungarian loss at all (``cues3d_ns.core.losses.logit_decay``); phase 3 then
 starts from a cross-entropy of 34 to 51,464 (sessions 17-18). Over the pixels phase 2 back-projects (accumulation

@@ -115,8 +115,13 @@ class Cues3DModelConfig(NerfactoModelConfig):
     """Weight of the phase-1 term pushing unmatched slots to zero probability (DM-NeRF)."""
     cross_entropy_loss_mult: float = 1.0
     """Weight of the phase-3 instance cross-entropy."""
-    instance_logit_decay: float = 0.0
-    """Weight of mean(z^2) over the rendered instance logits of every instance batch (both phases): bounds their scale."""
+    # Beyond the paper (which has no such term; 0 gives its loss). Without a bound the logits grow with the field and
+    # a ray whose softmax saturated on the wrong slot (p < 1e-8, DM-NeRF's epsilon) gets no Hungarian gradient at
+    # all; 1e-3 keeps the top-2 gap near 10 nats. Chosen by a rule written before six paired runs (two generated
+    # captures, five training seeds; README "The bound on the instance logits becomes the default"): mean PQ^scene
+    # 66.9 -> 73.5, worst run 52.6 -> 66.6.
+    instance_logit_decay: float = 1e-3
+    """Weight of mean(z^2) over the rendered instance logits of every instance batch (both phases): bounds their scale; 0 = the paper's loss."""
     cross_entropy_balance: float = 0.0
     """Phase 3: weight each ray by (its ID's rays in the batch)^-b; 1 = every instance of the batch counts equally, 0 = plain mean (paper)."""
     output_instance_logits: bool = False

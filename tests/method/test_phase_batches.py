@@ -109,6 +109,24 @@ def test_phase1_step_trains_the_instance_head_on_the_instance_batch_only(pipelin
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in pipeline.model.camera_optimizer.parameters())
 
 
+def test_logit_decay_is_on_by_default_weights_the_instance_batch_and_reaches_the_instance_field_only(pipeline):
+    pipeline.labels.phase.fill_(1)
+    pipeline.train()
+    assert pipeline.model.config.instance_logit_decay == pytest.approx(1e-3)  # session 20's default (README)
+    _, loss_dict, metrics = pipeline.get_train_loss_dict(step=1)
+    assert float(loss_dict["instance_logit_decay_loss"]) == pytest.approx(1e-3 * float(metrics["instance_logit_sq"]))
+    pipeline.model.zero_grad()
+    loss_dict["instance_logit_decay_loss"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pipeline.model.instance_field.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in pipeline.model.field.parameters())
+    pipeline.model.config.instance_logit_decay = 0.0  # the paper's loss: no such term, the scale still logged
+    try:
+        _, loss_dict, metrics = pipeline.get_train_loss_dict(step=1)
+        assert "instance_logit_decay_loss" not in loss_dict and "instance_logit_sq" in metrics
+    finally:
+        pipeline.model.config.instance_logit_decay = 1e-3
+
+
 def test_phase3_uses_the_all_image_batch_with_cross_entropy(pipeline):
     from cues3d_ns.method.datamanager import INSTANCE_RAY_BUNDLE
 
@@ -120,6 +138,7 @@ def test_phase3_uses_the_all_image_batch_with_cross_entropy(pipeline):
         pipeline.train()
         _, loss_dict, _ = pipeline.get_train_loss_dict(step=2)
         assert "instance_ce_loss" in loss_dict and "instance_hungarian_loss" not in loss_dict
+        assert "instance_logit_decay_loss" in loss_dict  # the bound holds in phase 3 too
     finally:
         pipeline.labels.phase.fill_(1)
 
