@@ -112,9 +112,10 @@ def test_phase1_step_trains_the_instance_head_on_the_instance_batch_only(pipelin
 def test_logit_decay_is_on_by_default_weights_the_instance_batch_and_reaches_the_instance_field_only(pipeline):
     pipeline.labels.phase.fill_(1)
     pipeline.train()
-    assert pipeline.model.config.instance_logit_decay == pytest.approx(1e-3)  # session 20's default (README)
+    weight = pipeline.model.config.instance_logit_decay
+    assert weight == pytest.approx(1e-3)  # session 20's default (README)
     _, loss_dict, metrics = pipeline.get_train_loss_dict(step=1)
-    assert float(loss_dict["instance_logit_decay_loss"]) == pytest.approx(1e-3 * float(metrics["instance_logit_sq"]))
+    assert float(loss_dict["instance_logit_decay_loss"]) == pytest.approx(weight * float(metrics["instance_logit_sq"]))
     pipeline.model.zero_grad()
     loss_dict["instance_logit_decay_loss"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pipeline.model.instance_field.parameters())
@@ -124,7 +125,7 @@ def test_logit_decay_is_on_by_default_weights_the_instance_batch_and_reaches_the
         _, loss_dict, metrics = pipeline.get_train_loss_dict(step=1)
         assert "instance_logit_decay_loss" not in loss_dict and "instance_logit_sq" in metrics
     finally:
-        pipeline.model.config.instance_logit_decay = 1e-3
+        pipeline.model.config.instance_logit_decay = weight
 
 
 def test_phase3_uses_the_all_image_batch_with_cross_entropy(pipeline):
