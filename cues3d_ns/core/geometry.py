@@ -136,23 +136,34 @@ class LabelVotes:
 
     def result(self) -> dict:
         """Per point ``instance`` (majority label, 0 = no vote), ``confidence`` (mean confidence of its winning
-        label's votes) and ``views`` (how many views voted for it)."""
+        label's votes), ``share`` (the winning label's share of the point's votes, 0 = no vote) and ``views`` (how
+        many views voted for it)."""
         n = len(self.votes)
         best = self.votes.argmax(1)
         nvotes = self.votes[np.arange(n), best].astype(np.float32)
         label = np.where(nvotes > 0, best, 0).astype(np.int32)
         conf = np.where(nvotes > 0, self.confidence_sum[np.arange(n), best] / np.maximum(nvotes, 1), 0.0)
-        return {"instance": label, "confidence": conf.astype(np.float32), "views": self.views.copy()}
+        share = np.where(nvotes > 0, nvotes / np.maximum(self.views, 1), 0.0)
+        return {"instance": label, "confidence": conf.astype(np.float32), "share": share.astype(np.float32),
+                "views": self.views.copy()}
 
 
-def instance_scores(instance: np.ndarray, confidence: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Per instance a confidence in [0, 1]: the mean rendered probability over its points (AP needs real scores)."""
+def instance_scores(instance: np.ndarray, confidence: np.ndarray,
+                    scored: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Instance ids (> 0) and per instance a confidence in [0, 1]: the mean ``confidence`` (rendered probability)
+    over its ``scored`` points (default: all). AP needs real scores (with one constant score the ScanNet rule gives
+    R·(1 + P)/2); the alternatives measured in session 21 (vote share, share × probability, stuff ranked last) did
+    not score a higher 3D AP50 (README Results).
+    """
+    instance = np.asarray(instance, dtype=np.int64)
     ids = np.unique(instance[instance > 0])
     if len(ids) == 0:
-        return ids, np.zeros(0, np.float32)
-    sums = np.bincount(instance, weights=confidence, minlength=int(ids.max()) + 1)
-    counts = np.bincount(instance, minlength=int(ids.max()) + 1)
-    return ids, (sums[ids] / np.maximum(counts[ids], 1)).astype(np.float32)
+        return ids, np.zeros(0, np.float64)
+    sel = np.ones(len(instance), bool) if scored is None else np.asarray(scored, bool)
+    m = int(ids.max()) + 1
+    sums = np.bincount(instance[sel], weights=np.asarray(confidence, np.float64)[sel], minlength=m)
+    counts = np.bincount(instance[sel], minlength=m)
+    return ids, sums[ids] / np.maximum(counts[ids], 1)
 
 
 def row_majority(rows: np.ndarray, labels: np.ndarray, num_rows: int, weights: Optional[np.ndarray] = None):

@@ -55,7 +55,7 @@ import cv2
 import numpy as np
 
 from cues3d_ns.core import metrics
-from cues3d_ns.core.geometry import row_majority, to_input_frame, to_model_frame
+from cues3d_ns.core.geometry import instance_scores, row_majority, to_input_frame, to_model_frame
 from cues3d_ns.io import label_io, layout, safe_io
 
 if TYPE_CHECKING:  # the rendering modules (torch, nerfstudio) load only when a run is evaluated
@@ -280,7 +280,8 @@ def sensor_depth_labels(points: np.ndarray, frames: Iterable[SensorFrame], match
     Returns:
         Per vertex ``instance`` (after the fill), ``projected`` (bool: labelled by the votes themselves),
         ``confidence`` (mean confidence of the winning votes; vote share when frames carry no confidence; 0 where
-        filled), ``votes`` (how many pixels voted for the vertex) and ``fill_rounds``.
+        filled), ``share`` (the winner's share of the vertex's votes; 0 where filled), ``votes`` (how many pixels
+        voted for the vertex) and ``fill_rounds``.
     """
     from scipy.spatial import cKDTree
 
@@ -301,6 +302,7 @@ def sensor_depth_labels(points: np.ndarray, frames: Iterable[SensorFrame], match
     n = len(points)
     instance = np.zeros(n, dtype=np.int64)
     confidence = np.zeros(n, dtype=np.float64)
+    share = np.zeros(n, dtype=np.float64)
     votes = np.zeros(n, dtype=np.int64)
     if vert:
         vert, lab, conf = np.concatenate(vert), np.concatenate(lab), np.concatenate(conf)
@@ -308,33 +310,22 @@ def sensor_depth_labels(points: np.ndarray, frames: Iterable[SensorFrame], match
         winner, count, conf_sum, votes = row_majority(vert, lab, n, conf)
         voted = winner >= 0
         instance[voted] = winner[voted]
+        share[voted] = count[voted] / np.maximum(votes[voted], 1)
         if weighted:  # mean rendered probability of the winning votes
             confidence[voted] = conf_sum[voted] / np.maximum(count[voted], 1)
         else:  # label maps alone: the vote share of the winner
-            confidence[voted] = count[voted] / np.maximum(votes[voted], 1)
+            confidence[voted] = share[voted]
     projected = instance > 0
     confidence[~projected] = 0.0
+    share[~projected] = 0.0
     rounds = 0
     if fill:
         instance, rounds = fill_unlabelled(points, instance, fill_radius, tree)
-    return {"instance": instance, "projected": projected, "confidence": confidence, "votes": votes,
+    return {"instance": instance, "projected": projected, "confidence": confidence, "share": share, "votes": votes,
             "fill_rounds": np.asarray(rounds)}
 
 
 # ---------------------------------------------------------------------------------------------------- scoring
-def instance_scores(instance: np.ndarray, confidence: np.ndarray, scored: Optional[np.ndarray] = None):
-    """Instance ids (> 0) and per instance the mean ``confidence`` over its ``scored`` points (default: all)."""
-    instance = np.asarray(instance, dtype=np.int64)
-    ids = np.unique(instance[instance > 0])
-    if len(ids) == 0:
-        return ids, np.zeros(0, np.float64)
-    sel = np.ones(len(instance), bool) if scored is None else np.asarray(scored, bool)
-    m = int(ids.max()) + 1
-    sums = np.bincount(instance[sel], weights=np.asarray(confidence, np.float64)[sel], minlength=m)
-    counts = np.bincount(instance[sel], minlength=m)
-    return ids, sums[ids] / np.maximum(counts[ids], 1)
-
-
 def _clean(value):
     """NaN -> None (JSON null), numpy scalars -> Python numbers."""
     if isinstance(value, dict):
@@ -673,8 +664,10 @@ def _frames_from_maps(predictions: Path, data: Path, stems_wanted: Optional[Sequ
     return out
 
 
-def _frames_from_pipeline(pipeline, min_accumulation: float, inst_class: Optional[np.ndarray],
-                          keep_rgb: Sequence[int], cache: Optional[Dict] = None) -> List[_Frame]:
+def held_out_frames(pipeline, min_accumulation: float, inst_class: Optional[np.ndarray],
+                    keep_rgb: Sequence[int], cache: Optional[Dict] = None) -> List[_Frame]:
+    """The run's renders of its held-out frames (instance, confidence, voted class; RGB for ``keep_rgb``), with each
+    camera in the input frame and units, as the 2D metrics and the sensor-depth protocol read them."""
     from cues3d_ns.runs.render import dataparser_frame, render_frames
 
     transform, scale = dataparser_frame(pipeline)
@@ -694,7 +687,9 @@ def _frames_from_pipeline(pipeline, min_accumulation: float, inst_class: Optiona
     return out
 
 
-def _sensor_frames(frames: Sequence[_Frame], gt: Path, units_per_metre: float) -> Iterable[SensorFrame]:
+def sensor_frames(frames: Sequence[_Frame], gt: Path, units_per_metre: float) -> Iterable[SensorFrame]:
+    """Each held-out frame with its sensor depth (``GT/depth/``) and the depth camera's intrinsics, for
+    :func:`sensor_depth_labels`."""
     dk = read_depth_intrinsics(gt)
     for fr in frames:
         depth = read_depth(depth_file(gt, fr.stem)) * units_per_metre
@@ -823,8 +818,8 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
         keep_rgb = figure_indices(len(test_stems), figure_frames)
         # Held-out renders are scored whole (no opacity cut), as the reference protocols do: the argmax of the rendered
         # logits is the label wherever the field is semi-transparent (a 160x120 floor often renders at opacity < 0.5).
-        frames = (_frames_from_pipeline(pipeline, cmd.held_out_min_accumulation, inst_class_arr,
-                                        keep_rgb, cache) if need else [])
+        frames = (held_out_frames(pipeline, cmd.held_out_min_accumulation, inst_class_arr, keep_rgb, cache)
+                  if need else [])
         out_dir = Path(cmd.output).parent if cmd.output else run_dir_of(cmd.load_config)
 
     # ------------------------------------------------------------------ 2D on the held-out frames
@@ -900,7 +895,7 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
         if "sensor-depth" in protocols:
             match_r = getattr(cmd, "match_radius", 0.05) * units_per_metre
             fill_r = getattr(cmd, "fill_radius", 0.1) * units_per_metre
-            res = sensor_depth_labels(xyz, _sensor_frames(frames, gt, units_per_metre), match_r, fill_r)
+            res = sensor_depth_labels(xyz, sensor_frames(frames, gt, units_per_metre), match_r, fill_r)
             proj = res["projected"]
             extra = {"frames": len(frames), "points_seen": int((res["votes"] > 0).sum()),
                      "points_projected": int(proj.sum()), "points_filled": int(((res["instance"] > 0) & ~proj).sum()),

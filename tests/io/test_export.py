@@ -125,6 +125,7 @@ def test_label_votes_take_the_majority_of_the_views_that_see_a_point():
     assert res["instance"].tolist() == [3, 5, 0]
     assert np.allclose(res["confidence"], [0.7, 0.5, 0.0])
     assert res["views"].tolist() == [3, 2, 0]
+    assert np.allclose(res["share"], [2 / 3, 1.0, 0.0])  # 2 of 3 views; both views that see point 1
 
 
 def test_voxel_majority_and_instance_scores():

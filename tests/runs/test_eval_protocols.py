@@ -51,6 +51,8 @@ def test_votes_argmax_radius_and_confidence():
     # with rendered confidences the score is their mean over the winning votes
     res = ev.sensor_depth_labels(points, [frame(1.0, 4, 0.9), frame(1.0, 4, 0.5), frame(1.0, 2, 1.0)], fill=False)
     assert res["confidence"][0] == pytest.approx(0.7)
+    # the winner's vote share is kept beside the probability (0 where the vertex is not labelled by the votes)
+    assert res["share"][0] == pytest.approx(2 / 3) and res["share"][1:].tolist() == [0.0, 0.0]
     # ties go to the smaller label, as np.argmax
     res = ev.sensor_depth_labels(points, [frame(1.0, 9), frame(1.0, 3)], fill=False)
     assert res["instance"][0] == 3
@@ -216,7 +218,7 @@ def _vote_agreement(scene: Path, gt: Path, max_median_distance: float = 0.02) ->
     frames = ev._frames_from_maps(scene / "gt" / "instance", scene, _held_out(scene))
     tree = cKDTree(xyz)
     agree, dists = [], []
-    for sf in ev._sensor_frames(frames, gt, 1.0):
+    for sf in ev.sensor_frames(frames, gt, 1.0):
         world, labels, _ = ev.backproject_labels(sf)
         d, idx = tree.query(world)
         dists.append(d)
