@@ -299,6 +299,27 @@ def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
     assert objects and all(len(line.split("|")) == 6 for line in objects)
 
 
+def test_instance_scores_benchmark_matches_cues3d_eval(trained, scene, tmp_path):
+    """The README's `python benchmarks/instance_scores.py --load-config RUN/config.yml --gt SCENE/gt` on the tiny run:
+    one row per score, AP <= AP50 <= AP25, and its `prob` row is what `cues3d eval --protocol sensor-depth` reports
+    (the same projection and score); `constant` is eval's --constant-confidence."""
+    import json
+
+    run_dir, _ = trained
+    script = Path(__file__).parents[2] / "benchmarks" / "instance_scores.py"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt", scene / "gt"])
+    rows = {r[2]: [float(x) for x in r[3:6]] for r in
+            ([c.strip() for c in line.split("|")] for line in proc.stdout.splitlines()) if len(r) == 6 and r[1] == "sensor-depth"}
+    assert list(rows) == ["prob", "share", "share x prob", "stuff last", "stuff-weighted", "constant"]
+    assert all(0.0 <= ap <= ap50 <= ap25 <= 100.0 for ap, ap50, ap25 in rows.values())
+    for flag, name in (([], "prob"), (["--constant-confidence"], "constant")):
+        out = tmp_path / f"eval_{name}.json"
+        run([BIN / "cues3d", "eval", "--load-config", run_dir / "config.yml", "--gt", scene / "gt", "--protocol",
+             "sensor-depth", "--figure-frames", "0", "--output", out, *flag])
+        row = json.loads(out.read_text())["3d_sensor_depth"]
+        assert rows[name] == pytest.approx([round(100 * row[k], 1) for k in ("ap", "ap50", "ap25")], abs=0.051)
+
+
 @pytest.mark.parametrize("script, args", [("rendered_protocol.py", []),
                                           ("phase2_variants.py", ["--gt-depth", "--variants", "paper"])])
 def test_benchmarks_refuse_gt_depth_from_another_camera(trained, scene, tmp_path, script, args):
