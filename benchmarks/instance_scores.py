@@ -49,8 +49,9 @@ def run_scores(config: Path, gt: Path, protocols: List[str]) -> Dict[str, Dict[s
     v = read_ply(gt / layout.GT_POINTS_FILE)
     xyz = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float64)
     gt_labels = np.loadtxt(gt / layout.GT_POINT_LABELS_FILE, dtype=np.int64).reshape(-1)
-    things = sorted(int(c["id"]) for c in ev.read_gt_classes(gt) if int(c["id"]) != 0 and not c.get("stuff"))
+    things = sorted(ev.thing_class_ids(ev.read_gt_classes(gt)))  # as cues3d eval's score_3d
     units_per_metre = 1.0 / float(pipeline.config.metres_per_unit)
+    defaults = ev.EvalSettings(gt=gt)  # cues3d eval's radii, tolerance and opacity cuts, so `prob` is its AP
 
     # Per instance id: 1 for a thing, 0 for stuff (hard), and the thing share of its class votes (soft).
     sem = pipeline.model.semantics
@@ -72,13 +73,14 @@ def run_scores(config: Path, gt: Path, protocols: List[str]) -> Dict[str, Dict[s
     out = {}
     for protocol in protocols:
         if protocol == "sensor-depth":
-            frames = ev.held_out_frames(pipeline, 0.0, None, [], session.render_cache)
-            res = ev.sensor_depth_labels(xyz, ev.sensor_frames(frames, gt, units_per_metre), 0.05 * units_per_metre,
-                                         0.1 * units_per_metre)
+            frames = ev.held_out_frames(pipeline, defaults.held_out_min_accumulation, None, [], session.render_cache)
+            res = ev.sensor_depth_labels(xyz, ev.sensor_frames(frames, gt, units_per_metre),
+                                         defaults.match_radius * units_per_metre, defaults.fill_radius * units_per_metre)
             scored = res["projected"]
         else:
             transform, scale = dataparser_frame(pipeline)
-            res = project_labels(pipeline, to_model_frame(xyz, transform, scale), 0.05, 0.5, cache=session.render_cache)
+            res = project_labels(pipeline, to_model_frame(xyz, transform, scale), defaults.depth_tolerance,
+                                 defaults.min_accumulation, cache=session.render_cache)
             scored = res["instance"] > 0
         instance = np.asarray(res["instance"], np.int64)
         ids, prob = instance_scores(instance, res["confidence"], scored)

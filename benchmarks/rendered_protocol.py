@@ -118,7 +118,9 @@ def best_iou(gt_mask: np.ndarray, instance: np.ndarray) -> float:
 
 def print_per_object(gt_labels: np.ndarray, results: dict, classes: list, names: dict) -> None:
     """Per GT thing (smallest first): points and best IoU under each variant."""
-    things = {int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")}
+    from cues3d_ns.runs.evaluate import thing_class_ids
+
+    things = set(thing_class_ids(classes))
     ids = [int(g) for g in np.unique(gt_labels[gt_labels > 0]) if int(g) // 1000 in things]
     ids.sort(key=lambda g: int((gt_labels == g).sum()))
     keys = list(results)

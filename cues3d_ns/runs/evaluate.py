@@ -112,6 +112,11 @@ def class_names(classes: List[Dict]) -> Dict[int, str]:
     return {int(c["id"]): str(c["name"]) for c in classes}
 
 
+def thing_class_ids(classes: List[Dict]) -> List[int]:
+    """The GT thing classes (not 0, not ``stuff``), in the class list's order: what instance metrics evaluate."""
+    return [int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")]
+
+
 def read_depth(path: Path) -> np.ndarray:
     """Sensor depth in metres (float32, 0 = invalid) from a uint16 millimetre PNG or a float-metre ``.npy``."""
     path = Path(path)
@@ -403,7 +408,7 @@ def score_2d(pred_sem: List[np.ndarray], pred_inst: List[np.ndarray], gt_sem: Li
             so pixels a method leaves unlabelled count against it; False treats them as "no prediction" (void).
     """
     num_classes = max(int(c["id"]) for c in classes) + 1
-    thing_ids = {int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")}
+    thing_ids = thing_class_ids(classes)
     pq = metrics.panoptic_quality_scene(pred_sem, pred_inst, gt_sem, gt_inst, thing_classes=thing_ids,
                                         pred_void_is_class=pred_void_is_class)
     conf = sum(metrics.confusion_matrix(p.ravel(), g.ravel(), num_classes) for p, g in zip(pred_sem, gt_sem))
@@ -454,7 +459,7 @@ def score_instance_recall(pred_inst: List[np.ndarray], gt_inst: List[np.ndarray]
         edges: size bucket edges in pixels.
         split: pixel size of the extra ``< split`` / ``>= split`` pair of buckets.
     """
-    thing_ids = {int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")}
+    thing_ids = thing_class_ids(classes)
     names = class_names(classes)
     r = metrics.instance_recall_by_size(pred_inst, gt_inst, gt_sem, thing_ids, edges=edges, split=split)
     row = {k: r[k] for k in ("frames", "iou_threshold", "things", "matched", "recall")}
@@ -522,7 +527,7 @@ def protocol_rows(gt_labels: np.ndarray, protocol: str, instance: np.ndarray, co
 
     names = class_names(classes)
     num_classes = max(names) + 1
-    thing_ids = [int(c["id"]) for c in classes if int(c["id"]) != 0 and not c.get("stuff")]
+    thing_ids = thing_class_ids(classes)
     ids, scores = instance_scores(instance, confidence, scored)
     if constant_confidence:  # the authors' eval/eval.py: `conf = 1` for every instance
         scores = np.ones_like(scores)
