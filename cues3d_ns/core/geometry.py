@@ -7,7 +7,7 @@ Coordinates: the model works in nerfstudio's normalised frame ``p_model = s · (
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Iterable, Literal, Optional, Tuple
 
 import numpy as np
 
@@ -148,12 +148,52 @@ class LabelVotes:
                 "views": self.views.copy()}
 
 
-def instance_scores(instance: np.ndarray, confidence: np.ndarray,
-                    scored: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+InstanceScore = Literal["view-support", "probability"]
+"""How ``cues3d eval`` / ``cues3d export`` score an instance for 3D AP (:func:`instance_scores`)."""
+
+
+def view_support(label_maps: Iterable[np.ndarray], num_ids: int) -> np.ndarray:
+    """Per instance id ``0..num_ids-1`` the fraction of the label maps (one per training view) that hold it.
+
+    Phase 2 gives an instance one ID in every view one of its masks was drawn in, so this counts the views whose
+    masks stand behind the instance; a floater or a fragment that one or two masks left behind holds few.
+
+    Args:
+        label_maps: the corrected instance maps M̃, one (H, W) integer map per training view, 0 = none.
+        num_ids: the length of the result (ids at or above it are ignored).
+
+    Returns:
+        (num_ids,) float64 in [0, 1]; id 0 (no instance) is 0.
+    """
+    count = np.zeros(num_ids, np.float64)
+    n = 0
+    for m in label_maps:
+        ids = np.unique(np.asarray(m))
+        ids = ids[(ids > 0) & (ids < num_ids)].astype(np.int64)
+        count[ids] += 1
+        n += 1
+    return count / max(n, 1)
+
+
+def instance_scores(instance: np.ndarray, confidence: np.ndarray, scored: Optional[np.ndarray] = None,
+                    support: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Instance ids (> 0) and per instance a confidence in [0, 1]: the mean ``confidence`` (rendered probability)
-    over its ``scored`` points (default: all). AP needs real scores (with one constant score the ScanNet rule gives
-    R·(1 + P)/2); the alternatives measured in session 21 (vote share, share × probability, stuff ranked last) did
-    not score a higher 3D AP50 (README Results).
+    over its ``scored`` points (default: all), times ``support[id]`` when given.
+
+    AP needs real scores (with one constant score the ScanNet rule gives R·(1 + P)/2). The mean probability alone
+    was the score until session 22; times :func:`view_support` (the fraction of training views whose corrected map
+    holds the instance) it ranks the instances better: 3D AP50 +8.3 (sensor-depth) and +10.6 (rendered protocol)
+    over six runs, small things' AP unchanged (README Results, "The instance score ..., session 22"). Vote share,
+    share × probability and stuff ranked last did not beat the probability (session 21).
+
+    Args:
+        instance: (P,) instance id per point, 0 = none.
+        confidence: (P,) per point, e.g. the rendered probability of its label.
+        scored: (P,) bool, the points that score their instance; None = all.
+        support: per instance id a weight in [0, 1] (e.g. :func:`view_support`), indexed by id; None = 1.
+
+    Returns:
+        (ids, scores): the sorted ids > 0 present in ``instance`` and their scores (float64).
     """
     instance = np.asarray(instance, dtype=np.int64)
     ids = np.unique(instance[instance > 0])
@@ -163,7 +203,13 @@ def instance_scores(instance: np.ndarray, confidence: np.ndarray,
     m = int(ids.max()) + 1
     sums = np.bincount(instance[sel], weights=np.asarray(confidence, np.float64)[sel], minlength=m)
     counts = np.bincount(instance[sel], minlength=m)
-    return ids, sums[ids] / np.maximum(counts[ids], 1)
+    scores = sums[ids] / np.maximum(counts[ids], 1)
+    if support is not None:
+        support = np.asarray(support, np.float64).reshape(-1)
+        if int(ids.max()) >= len(support):
+            raise ValueError(f"instance id {int(ids.max())} has no support value (support covers ids < {len(support)})")
+        scores = scores * support[ids]
+    return ids, scores
 
 
 def row_majority(rows: np.ndarray, labels: np.ndarray, num_rows: int, weights: Optional[np.ndarray] = None):

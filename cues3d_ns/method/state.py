@@ -39,6 +39,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from cues3d_ns.core.geometry import view_support
+
 PHASE_HUNGARIAN = 1
 """Phase 1: per-image mask IDs, Hungarian-matched to the instance slots."""
 PHASE_CROSS_ENTROPY = 3
@@ -112,6 +114,14 @@ class LabelStore(nn.Module):
 
     def all_maps(self) -> List[np.ndarray]:
         return [self.get_map(i).cpu().numpy() for i in range(len(self))]
+
+    def view_support(self, num_ids: int) -> Optional[np.ndarray]:
+        """Per global instance id the fraction of training views whose corrected map holds it
+        (:func:`~cues3d_ns.core.geometry.view_support`); None before phase 2, when the maps hold per-image mask IDs
+        that mean nothing across views."""
+        if int(self.phase) != PHASE_CROSS_ENTROPY or self.is_empty:
+            return None
+        return view_support(self.all_maps(), num_ids)
 
     def lookup(self, indices: Tensor) -> Tensor:
         """Labels of rays given nerfstudio's ``batch["indices"]`` = (camera index, y, x) rows → (R,) int64."""

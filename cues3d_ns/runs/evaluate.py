@@ -55,7 +55,7 @@ import cv2
 import numpy as np
 
 from cues3d_ns.core import metrics
-from cues3d_ns.core.geometry import instance_scores, row_majority, to_input_frame, to_model_frame
+from cues3d_ns.core.geometry import InstanceScore, instance_scores, row_majority, to_input_frame, to_model_frame
 from cues3d_ns.io import label_io, layout, safe_io
 
 if TYPE_CHECKING:  # the rendering modules (torch, nerfstudio) load only when a run is evaluated
@@ -502,7 +502,7 @@ def protocol_rows(gt_labels: np.ndarray, protocol: str, instance: np.ndarray, co
                   scored: np.ndarray, classes: List[Dict], instance_class: Optional[Dict[int, int]],
                   superpoints: Optional[np.ndarray], per_class: bool, extra: Dict,
                   subset: Optional[np.ndarray] = None, arrays: Optional[Dict] = None,
-                  constant_confidence: bool = False) -> Dict[str, Dict]:
+                  constant_confidence: bool = False, support: Optional[np.ndarray] = None) -> Dict[str, Dict]:
     """The JSON rows of one protocol: without and (when superpoints are given) with superpoint pooling.
 
     Args:
@@ -519,6 +519,8 @@ def protocol_rows(gt_labels: np.ndarray, protocol: str, instance: np.ndarray, co
         subset: (P,) bool, points for the extra ``*_subset`` AP (see :func:`score_3d`).
         arrays: when given, receives per row what pooling AP over scenes needs (:func:`save_prediction_arrays`).
         constant_confidence: score every instance 1 (the authors' ``eval/eval.py``).
+        support: per instance id the weight its mean confidence is multiplied by (:func:`instance_scores`; the run's
+            view support); None = the mean confidence alone.
 
     Returns:
         Row key (:func:`section_name`) -> row.
@@ -528,7 +530,7 @@ def protocol_rows(gt_labels: np.ndarray, protocol: str, instance: np.ndarray, co
     names = class_names(classes)
     num_classes = max(names) + 1
     thing_ids = thing_class_ids(classes)
-    ids, scores = instance_scores(instance, confidence, scored)
+    ids, scores = instance_scores(instance, confidence, scored, support)
     if constant_confidence:  # the authors' eval/eval.py: `conf = 1` for every instance
         scores = np.ones_like(scores)
     variants = [(False, instance)]
@@ -740,6 +742,8 @@ class EvalSettings:
     """Also report per-class 3D AP (semantic instance segmentation), per protocol, in the JSON and as a table."""
     constant_confidence: bool = False
     """3D AP with confidence 1 for every instance, as the authors' eval/eval.py (AP becomes R*(1+P)/2); default: real scores."""
+    instance_score: InstanceScore = "view-support"
+    """3D AP confidence of an instance: its mean rendered probability x the fraction of training views whose corrected label map holds it (view-support), or the probability alone (probability, the score before session 22)."""
     pq_pred_void: Literal["class", "void"] = "class"
     """PQ^scene: predicted class 0 is a stuff class of its own (class, Panoptic Lifting's scorer) or no prediction (void)."""
     depth_tolerance: float = 0.05
@@ -787,6 +791,7 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
     figure_frames = int(getattr(cmd, "figure_frames", 12))
 
     inst_class = None
+    support = None  # per instance id, the weight of its 3D AP score (the run's view support)
     if from_maps:
         data = Path(cmd.data) if getattr(cmd, "data", None) else gt.parent
         frames = _frames_from_maps(cmd.predictions, data, held_out_only=bool(getattr(cmd, "held_out_only", False)))
@@ -815,6 +820,11 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
         inst_class_arr = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else None
         if inst_class_arr is not None:
             inst_class = {int(i): int(c) for i, c in enumerate(inst_class_arr)}
+        if getattr(cmd, "instance_score", "view-support") == "view-support":
+            support = pipeline.labels.view_support(pipeline.model.config.num_instances)
+            if support is None:
+                CONSOLE.print("[yellow]The run has not reached phase 2 (no global instance IDs in its label maps): 3D AP "
+                              "scores each instance by its mean rendered probability alone")
         mpu = getattr(cmd, "metres_per_unit", None) or float(getattr(pipeline.config, "metres_per_unit", 1.0))
         units_per_metre = 1.0 / float(mpu)
         test_stems = [Path(p).stem for p in pipeline.datamanager.eval_dataset._dataparser_outputs.image_filenames]
@@ -889,6 +899,7 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
         sp = read_superpoints(cmd.superpoints, len(xyz)) if getattr(cmd, "superpoints", None) else None
         arrays: Dict[str, Dict] = {}
         constant = bool(getattr(cmd, "constant_confidence", False))
+        results["instance_score"] = "constant" if constant else ("view-support" if support is not None else "probability")
         if "rendered" in protocols:
             transform, scale = dataparser_frame(pipeline)
             proj = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance, cmd.min_accumulation,
@@ -896,7 +907,7 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
             extra = {"points_seen": int((proj["views"] > 0).sum())}
             results.update(protocol_rows(gt_labels, "rendered", proj["instance"], proj["confidence"], proj["instance"] > 0,
                                          classes, inst_class, sp, cmd.per_class, extra, arrays=arrays,
-                                         constant_confidence=constant))
+                                         constant_confidence=constant, support=support))
         if "sensor-depth" in protocols:
             match_r = getattr(cmd, "match_radius", 0.05) * units_per_metre
             fill_r = getattr(cmd, "fill_radius", 0.1) * units_per_metre
@@ -907,7 +918,7 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
                      "fill_rounds": int(res["fill_rounds"])}
             rows = protocol_rows(gt_labels, "sensor-depth", res["instance"], res["confidence"], proj, classes,
                                  inst_class, sp, cmd.per_class, extra, subset=proj, arrays=arrays,
-                                 constant_confidence=constant)
+                                 constant_confidence=constant, support=support)
             results.update(rows)
         from cues3d_ns.runs.eval_summary import AP_MATCHES_KEY, ap_matches
 
@@ -976,7 +987,8 @@ def print_table(results: Dict) -> None:
                 shown = str(int(value)) if key in counts else f"{100 * value:.1f}"
                 table.add_row(f"{label} {key}", shown)
     CONSOLE.print(table)
-    CONSOLE.print("(AP, PQ, mIoU, mAcc, ARI, NMI in %; *_subset: on the points the projection itself labels)")
+    CONSOLE.print("(AP, PQ, mIoU, mAcc, ARI, NMI in %; *_subset: on the points the projection itself labels"
+                  + (f"; 3D AP ranks instances by {results['instance_score']})" if "instance_score" in results else ")"))
     per = [(s, r) for s, r in results.items() if isinstance(r, dict) and isinstance(r.get("per_class"), dict)]
     if per:
         ptable = Table(title="Per-class 3D AP (%)")

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Literal, Optional
 
 import numpy as np
 
-from cues3d_ns.core.geometry import instance_scores, to_input_frame, to_model_frame
+from cues3d_ns.core.geometry import InstanceScore, instance_scores, to_input_frame, to_model_frame
 from cues3d_ns.core.palette import colorize_ids
 from cues3d_ns.core.superpoints import pool_labels
 from cues3d_ns.io import export as ex
@@ -50,6 +50,8 @@ class ExportSettings:
     floaters and far background; a room's surfaces lie within a few metres of the camera path). Negative = keep all."""
     color_by: Literal["rgb", "instance", "semantic"] = "rgb"
     """Vertex colours of the PLY: the scene's colour, or a fixed colour per instance / per class (for viewing)."""
+    instance_score: InstanceScore = "view-support"
+    """Each instance's confidence (ScanNet layout, PLY/NPZ instance_scores): its mean rendered probability x the fraction of training views whose corrected label map holds it (view-support, as cues3d eval), or the probability alone."""
 
 
 def export_points(cmd: ExportSettings, session: Optional[RunSession] = None) -> None:
@@ -77,7 +79,8 @@ def export_points(cmd: ExportSettings, session: Optional[RunSession] = None) -> 
                              cache=cache)
         instance, confidence = res["instance"], res["confidence"]
         if cmd.superpoints is not None:
-            # scores stay those of the projected vertices; the superpoints only complete the masks
+            # scores stay those of the projected vertices (the view support is applied once, below); the superpoints
+            # only complete the masks
             ids0, scores0 = instance_scores(instance, confidence)
             instance = pool_labels(instance, read_superpoints(cmd.superpoints, len(xyz))).astype(np.int32)
             lut = np.zeros(int(max(ids0.max(initial=0), instance.max(initial=0))) + 1, np.float32)
@@ -99,7 +102,10 @@ def export_points(cmd: ExportSettings, session: Optional[RunSession] = None) -> 
     sem_state = pipeline.model.semantics
     inst_class = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else np.zeros(pipeline.model.config.num_instances, np.int64)
     semantic = inst_class[instance]
-    ids, scores = instance_scores(instance, confidence)
+    # The same score as cues3d eval's, so a ScanNet-layout export ranks its instances as eval's AP did.
+    support = (pipeline.labels.view_support(pipeline.model.config.num_instances)
+               if getattr(cmd, "instance_score", "view-support") == "view-support" else None)
+    ids, scores = instance_scores(instance, confidence, support=support)
     if cmd.format == "scannet":
         scene = cmd.scene_name or Path(pipeline.datamanager.config.dataparser.data).resolve().name
         data_root = Path(pipeline.datamanager.config.dataparser.data)

@@ -301,8 +301,9 @@ def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
 
 def test_instance_scores_benchmark_matches_cues3d_eval(trained, scene, tmp_path):
     """The README's `python benchmarks/instance_scores.py --load-config RUN/config.yml --gt SCENE/gt` on the tiny run:
-    one row per score, AP <= AP50 <= AP25, and its `prob` row is what `cues3d eval --protocol sensor-depth` reports
-    (the same projection and score); `constant` is eval's --constant-confidence."""
+    one row per score, AP <= AP50 <= AP25, and its `views x prob` row is what `cues3d eval --protocol sensor-depth`
+    reports by default (the same projection and score), `prob` is eval's --instance-score probability and `constant`
+    its --constant-confidence; eval.json and the export name / carry the score."""
     import json
 
     run_dir, _ = trained
@@ -310,14 +311,28 @@ def test_instance_scores_benchmark_matches_cues3d_eval(trained, scene, tmp_path)
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt", scene / "gt"])
     rows = {r[2]: [float(x) for x in r[3:6]] for r in
             ([c.strip() for c in line.split("|")] for line in proc.stdout.splitlines()) if len(r) == 6 and r[1] == "sensor-depth"}
-    assert list(rows) == ["prob", "share", "share x prob", "stuff last", "stuff-weighted", "constant"]
+    assert list(rows) == ["views x prob", "prob", "views + prob", "share", "share x prob", "stuff last",
+                          "stuff-weighted", "constant"]
     assert all(0.0 <= ap <= ap50 <= ap25 <= 100.0 for ap, ap50, ap25 in rows.values())
-    for flag, name in (([], "prob"), (["--constant-confidence"], "constant")):
-        out = tmp_path / f"eval_{name}.json"
+    for flag, name, score in (([], "views x prob", "view-support"), (["--instance-score", "probability"], "prob", "probability"),
+                              (["--constant-confidence"], "constant", "constant")):
+        out = tmp_path / score / "eval.json"  # own folder: the prediction arrays go beside it
         run([BIN / "cues3d", "eval", "--load-config", run_dir / "config.yml", "--gt", scene / "gt", "--protocol",
              "sensor-depth", "--figure-frames", "0", "--output", out, *flag])
-        row = json.loads(out.read_text())["3d_sensor_depth"]
+        result = json.loads(out.read_text())
+        assert result["instance_score"] == score
+        row = result["3d_sensor_depth"]
         assert rows[name] == pytest.approx([round(100 * row[k], 1) for k in ("ap", "ap50", "ap25")], abs=0.051)
+    # the default eval's saved scores are the mean probability x the view support of the corrected maps
+    from cues3d_ns.core.geometry import view_support
+
+    maps = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((run_dir / "corrected_instances").glob("*.png"))]
+    sup = view_support(maps, 200)
+    arrays = {score: np.load(json.loads((tmp_path / score / "eval.json").read_text())["3d_sensor_depth"]["predictions_file"])
+              for score in ("view-support", "probability")}
+    with_support, alone = arrays["view-support"], arrays["probability"]
+    assert with_support["instance_ids"].tolist() == alone["instance_ids"].tolist()
+    assert np.allclose(with_support["instance_scores"], alone["instance_scores"] * sup[alone["instance_ids"]], atol=1e-6)
 
 
 @pytest.mark.parametrize("script, args", [("rendered_protocol.py", []),
@@ -457,6 +472,16 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     assert len(z["instance"]) == len(read_ply(scene / "gt" / "points.ply")["x"])
     assert len(z["instance_ids"]) == len(z["instance_scores"]) > 0
     assert ((z["instance_scores"] >= 0) & (z["instance_scores"] <= 1)).all()
+    # the scores are cues3d eval's: mean probability x view support (--instance-score probability: the first alone)
+    alone = tmp_path / "gt_points_prob.npz"
+    run([BIN / "cues3d", "export", "--load-config", cfg, "--output", alone, "--points", scene / "gt" / "points.ply", *loose,
+         "--instance-score", "probability"])
+    za = np.load(alone)
+    from cues3d_ns.core.geometry import view_support
+
+    sup = view_support([cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((run_dir / "corrected_instances").glob("*.png"))], 200)
+    assert z["instance_ids"].tolist() == za["instance_ids"].tolist()
+    assert np.allclose(z["instance_scores"], za["instance_scores"] * sup[za["instance_ids"]], atol=1e-6)
 
     bench = tmp_path / "scannet"
     run([BIN / "cues3d", "export", "--load-config", cfg, "--output", bench, "--points", scene / "gt" / "points.ply",

@@ -12,6 +12,7 @@ from cues3d_ns.core.geometry import (
     ray_length_per_z,
     to_input_frame,
     to_model_frame,
+    view_support,
     visible_pixels,
     voxel_majority,
 )
@@ -134,6 +135,32 @@ def test_voxel_majority_and_instance_scores():
     assert len(mean) == 2 and lab.tolist() == [4, 9] and np.allclose(conf[:, 0], [0.4, 1.0])
     ids, scores = instance_scores(np.array([3, 3, 5, 0]), np.array([0.5, 1.0, 0.2, 0.9]))
     assert ids.tolist() == [3, 5] and np.allclose(scores, [0.75, 0.2])
+
+
+def test_view_support_counts_the_views_that_hold_an_instance():
+    maps = [np.array([[1, 1], [2, 0]]), np.array([[1, 0], [0, 0]]), np.array([[0, 0], [0, 0]]),
+            np.array([[1, 9], [3, 3]])]
+    # id 1 in three of four views, 2 and 3 in one each, 9 is beyond num_ids (ignored), 0 is never an instance
+    assert np.allclose(view_support(maps, 5), [0.0, 0.75, 0.25, 0.25, 0.0])
+    assert np.allclose(view_support([], 3), 0.0)
+
+
+def test_view_support_ranks_a_well_seen_object_above_a_confident_fragment():
+    """Session 22's score: the mean probability times the view support. A fragment that one view's mask left
+    behind (probability 0.9, 1 of 10 views) ranks below an object held by 8 of 10 views (probability 0.7)."""
+    instance = np.array([1, 1, 1, 2, 2, 0])
+    confidence = np.array([0.7, 0.6, 0.8, 0.9, 0.9, 1.0])
+    support = np.zeros(3)
+    support[1], support[2] = 0.8, 0.1
+    ids, prob = instance_scores(instance, confidence)
+    assert ids.tolist() == [1, 2] and prob[1] > prob[0]  # by probability alone the fragment comes first
+    ids, scores = instance_scores(instance, confidence, support=support)
+    assert np.allclose(scores, [0.7 * 0.8, 0.9 * 0.1]) and scores[0] > scores[1]
+    # the scored-points mask still decides which points enter the mean
+    _, part = instance_scores(instance, confidence, np.array([1, 0, 0, 1, 1, 1], bool), support)
+    assert np.allclose(part, [0.7 * 0.8, 0.9 * 0.1])
+    with pytest.raises(ValueError, match="instance id 2 has no support value"):
+        instance_scores(instance, confidence, support=support[:2])
 
 
 # A copy of the official evaluator's prediction reader (ScanNet BenchmarkScripts/util_3d.py,

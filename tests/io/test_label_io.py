@@ -109,6 +109,21 @@ def test_label_store_lookup_and_checkpoint_roundtrip():
     assert np.array_equal(fresh.get_map(1).numpy(), b)
 
 
+def test_label_store_view_support_only_after_phase_2():
+    """Before phase 2 the maps hold each image's own mask IDs (mask 1 of view 0 and of view 1 are unrelated), so
+    there is no view support; after the switch each global ID's support is the fraction of views holding it, also
+    in a store loaded from the checkpoint (what cues3d eval / export read)."""
+    store = LabelStore()
+    store.set_maps([np.array([[1, 2]], np.int16), np.array([[1, 0]], np.int16)])
+    assert store.view_support(4) is None
+    store.start_cross_entropy_phase([np.array([[1, 2]], np.int16), np.array([[3, 1]], np.int16)], num_instances=3)
+    assert np.allclose(store.view_support(4), [0.0, 1.0, 0.5, 0.5])
+    fresh = LabelStore()
+    fresh.load_state_dict(store.state_dict())
+    assert np.allclose(fresh.view_support(4), [0.0, 1.0, 0.5, 0.5])
+    assert LabelStore().view_support(4) is None  # an empty store (ns-viewer before loading)
+
+
 def test_semantic_state_loads_into_an_empty_model():
     from cues3d_ns.method.state import SemanticState
 

@@ -301,8 +301,11 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
                     "accumulation": z + opacity, "depth": z, "points": torch.zeros(h, w, 3), "rgb": torch.zeros(h, w, 3)}
 
     outputs = SimpleNamespace(image_filenames=[synth_scene / "images" / f"{st}.png" for st in stems])
+    from cues3d_ns.method.state import LabelStore
+
     pipeline = SimpleNamespace(
         model=StandIn(), config=SimpleNamespace(metres_per_unit=1.0),
+        labels=LabelStore(),  # empty, as before phase 2: no view support, so instances are scored by probability
         datamanager=SimpleNamespace(eval_dataset=SimpleNamespace(cameras=cams, _dataparser_outputs=outputs),
                                     train_dataparser_outputs=SimpleNamespace(
                                         dataparser_transform=torch.tensor(np.concatenate([R, t[:, None]], 1)),
@@ -315,6 +318,7 @@ def test_run_path_converts_cameras_back_to_the_input_frame(synth_scene, tmp_path
                                output=tmp_path / "eval.json"), session)
     row = res["3d_sensor_depth"]
     assert row["frames"] == len(stems) and row["ap_subset"] >= 0.90, row
+    assert res["instance_score"] == "probability"
     # same vertices as from the maps on disk (the confidences differ: rendered 0.8 vs vote share)
     maps = _eval(gt=synth_scene / "gt", predictions=_perfect_maps(synth_scene, tmp_path / "p"), protocol=("sensor-depth",),
                  output=tmp_path / "maps.json")["3d_sensor_depth"]
