@@ -4,10 +4,15 @@
         [--protocol sensor-depth rendered]
 
 3D AP integrates precision over recall in the order of the instances' scores, so the score matters as much as the
-masks. ``cues3d eval`` scores an instance by the mean rendered probability of its points (``prob``). This prints,
-for the same projection of the same renders (``cues3d eval``'s code; the ``prob`` row equals its AP), the AP with
-the other scores one could use:
+masks. ``cues3d eval`` scores an instance by the mean rendered probability of its points times its view support,
+the fraction of training views whose corrected label map holds it (``views x prob``, the default since session 22;
+``--instance-score probability`` gives ``prob``). This prints, for the same projection of the same renders
+(``cues3d eval``'s code; the ``views x prob`` and ``prob`` rows equal its AP with either setting), the AP with the
+scores one could use:
 
+- ``views x prob``: the default (above);
+- ``prob``: the mean rendered probability alone (the default until session 22);
+- ``views + prob``: the number of training views holding the instance, ``prob`` breaking ties;
 - ``share``: the mean, over the instance's points, of the winning label's share of the point's votes (how
   consistently the views agree on the point);
 - ``share x prob``: both, per point;
@@ -19,7 +24,7 @@ the other scores one could use:
   rule gives AP = R·(1 + P)/2, halfway between a random order (about P·R) and a perfect one (R).
 
 Points a projection labels only by the sensor-depth protocol's neighbour fill do not score their instance, as in
-``cues3d eval``. With several runs the last rows are the means over the runs (README Results, session 21).
+``cues3d eval``. With several runs the last rows are the means over the runs (README Results, sessions 21 and 22).
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
-SCORES = ("prob", "share", "share x prob", "stuff last", "stuff-weighted", "constant")
+SCORES = ("views x prob", "prob", "views + prob", "share", "share x prob", "stuff last", "stuff-weighted", "constant")
 
 
 def run_scores(config: Path, gt: Path, protocols: List[str]) -> Dict[str, Dict[str, Tuple[float, float, float]]]:
@@ -70,6 +75,7 @@ def run_scores(config: Path, gt: Path, protocols: List[str]) -> Dict[str, Dict[s
             k = min(n_slots, len(named))
             soft[:k] = np.where(named[:k] > 0, sv.votes[:k][:, ~stuff].sum(1) / np.maximum(named[:k], 1), 1.0)
 
+    support = pipeline.labels.view_support(n_slots)  # None for a run stopped before phase 2
     out = {}
     for protocol in protocols:
         if protocol == "sensor-depth":
@@ -87,6 +93,9 @@ def run_scores(config: Path, gt: Path, protocols: List[str]) -> Dict[str, Dict[s
         _, share = instance_scores(instance, res["share"], scored)
         _, both = instance_scores(instance, np.asarray(res["share"]) * np.asarray(res["confidence"]), scored)
         per = {"prob": prob, "share": share, "share x prob": both, "constant": np.ones_like(prob)}
+        if support is not None:
+            per["views x prob"] = prob * support[ids]
+            per["views + prob"] = np.rint(support[ids] * len(pipeline.labels)) + prob
         if hard is not None:
             per["stuff last"] = prob * hard[ids]
         if soft is not None:
