@@ -899,7 +899,9 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
         sp = read_superpoints(cmd.superpoints, len(xyz)) if getattr(cmd, "superpoints", None) else None
         arrays: Dict[str, Dict] = {}
         constant = bool(getattr(cmd, "constant_confidence", False))
-        results["instance_score"] = "constant" if constant else ("view-support" if support is not None else "probability")
+        # what ranks the instances for 3D AP; label maps (--predictions) carry no probability, their points' vote share
+        results["instance_score"] = ("constant" if constant else "vote share" if from_maps
+                                     else "view-support" if support is not None else "probability")
         if "rendered" in protocols:
             transform, scale = dataparser_frame(pipeline)
             proj = project_labels(pipeline, to_model_frame(xyz, transform, scale), cmd.depth_tolerance, cmd.min_accumulation,

@@ -181,6 +181,7 @@ def test_perfect_maps_score_on_the_projected_vertices(synth_scene, tmp_path):
                 per_class=True, output=tmp_path / "eval.json")
     row = res["3d_sensor_depth"]
     assert row["frames"] == 4 and row["protocol"] == "sensor-depth"
+    assert res["instance_score"] == "vote share"  # label maps carry no rendered probability and no training views
     assert row["ap_subset"] >= 0.90, row
     assert 0.05 < row["points_projected"] / row["points"] < 0.5  # 4 views of 80x60 px: ~10 % of the vertices
     assert row["points_labelled"] == row["points_projected"] + row["points_filled"]
