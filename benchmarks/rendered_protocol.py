@@ -12,7 +12,8 @@ either part swapped for the scene's ground truth:
   the GT depth (``gt/depth/``, camera z in metres, turned into model units along each pixel's ray); with GT depth
   the run's labels are its argmax at every pixel (the low-opacity cut is the geometry's failure, not the labels').
 
-The first row is the protocol itself (its AP equals ``cues3d eval``'s rendered row); GT labels + rendered depth is
+The first row is the protocol itself (its AP equals ``cues3d eval``'s rendered row: the run's instances ranked by
+the mean probability x the view support, as eval ranks them; GT labels score 1); GT labels + rendered depth is
 the most the protocol can give with this geometry, run labels + GT depth what these labels would score with true
 geometry. Needs a scene whose ``gt/`` has per-frame instance and depth maps of the training views, the depth
 registered to the colour camera (``cues3d synth`` writes them); a separate depth camera (``gt/depth/intrinsics.json``,
@@ -96,9 +97,11 @@ def main() -> None:
     print(f"{'labels':>7} | {'depth':>8} | points labelled | instances | {'AP':>5} | {'AP50':>5} | {'AP25':>5}")
     print("-" * 70)
     results = {key: votes.result() for key, votes in rows.items()}
+    # the run's instances are ranked as cues3d eval ranks them (mean probability x view support); GT labels score 1
+    support = {"run": pipeline.labels.view_support(num_labels), "GT": None}
     for (lab, dep), res in results.items():
         row = protocol_rows(gt_labels, "rendered", res["instance"], res["confidence"], res["instance"] > 0, classes,
-                            None, None, False, {})["3d"]
+                            None, None, False, {}, support=support[lab])["3d"]
         print(f"{lab:>7} | {dep:>8} | {row['points_labelled'] / len(points):15.1%} | {row['instances']:9d} | "
               f"{100 * row['ap']:5.1f} | {100 * row['ap50']:5.1f} | {100 * row['ap25']:5.1f}")
     if args.per_object:

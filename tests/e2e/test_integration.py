@@ -281,9 +281,10 @@ def test_logit_scale_benchmark_prints_its_table(trained):
     assert int(rows[2][1]) == int(rows[0][1]) + int(rows[1][1])
 
 
-def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
+def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained, scene, tmp_path):
     """The README's `python benchmarks/rendered_protocol.py --load-config RUN/config.yml --per-object` on the tiny
-    run: the four label/depth rows in order, AP <= AP50 <= AP25, and a per-object table."""
+    run: the four label/depth rows in order, AP <= AP50 <= AP25, a per-object table, and its first row is
+    `cues3d eval --protocol rendered` (same projection, same instance score)."""
     run_dir, _ = trained
     script = Path(__file__).parents[2] / "benchmarks" / "rendered_protocol.py"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--per-object"])
@@ -294,6 +295,12 @@ def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained):
         ap, ap50, ap25 = (float(x) for x in r[4:7])
         assert 0.0 <= ap <= ap50 <= ap25 <= 100.0
         assert 0.0 <= float(r[2].rstrip("%")) <= 100.0
+    out = tmp_path / "eval.json"
+    run([BIN / "cues3d", "eval", "--load-config", run_dir / "config.yml", "--gt", scene / "gt", "--protocol", "rendered",
+         "--figure-frames", "0", "--output", out])
+    row = json.loads(out.read_text())["3d"]
+    assert [float(x) for x in rows[0][4:7]] == pytest.approx([round(100 * row[k], 1) for k in ("ap", "ap50", "ap25")],
+                                                              abs=0.051)
     header = next(line for line in proc.stdout.splitlines() if line.strip().startswith("GT thing |"))
     objects = proc.stdout.split(header, 1)[1].strip().splitlines()
     assert objects and all(len(line.split("|")) == 6 for line in objects)
