@@ -65,6 +65,15 @@ def trained(scene, tmp_path_factory):
     return run_dir, proc.stdout + proc.stderr
 
 
+def _view_support_of_written_maps(run_dir):
+    """Per instance id (U = 200) the fraction of the run's M̃ PNGs (``corrected_instances/``) that hold it: the
+    support cues3d eval / export read from the checkpoint's label store, recomputed from the files."""
+    from cues3d_ns.core.geometry import view_support
+
+    maps = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((run_dir / "corrected_instances").glob("*.png"))]
+    return view_support(maps, 200)
+
+
 def _checkpoint_steps(run_dir):
     return sorted(int(re.search(r"step-(\d+)", p.name).group(1)) for p in (run_dir / "nerfstudio_models").glob("*.ckpt"))
 
@@ -331,10 +340,7 @@ def test_instance_scores_benchmark_matches_cues3d_eval(trained, scene, tmp_path)
         row = result["3d_sensor_depth"]
         assert rows[name] == pytest.approx([round(100 * row[k], 1) for k in ("ap", "ap50", "ap25")], abs=0.051)
     # the default eval's saved scores are the mean probability x the view support of the corrected maps
-    from cues3d_ns.core.geometry import view_support
-
-    maps = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((run_dir / "corrected_instances").glob("*.png"))]
-    sup = view_support(maps, 200)
+    sup = _view_support_of_written_maps(run_dir)
     arrays = {score: np.load(json.loads((tmp_path / score / "eval.json").read_text())["3d_sensor_depth"]["predictions_file"])
               for score in ("view-support", "probability")}
     with_support, alone = arrays["view-support"], arrays["probability"]
@@ -484,9 +490,7 @@ def test_render_labels_export_and_eval(trained, scene, tmp_path):
     run([BIN / "cues3d", "export", "--load-config", cfg, "--output", alone, "--points", scene / "gt" / "points.ply", *loose,
          "--instance-score", "probability"])
     za = np.load(alone)
-    from cues3d_ns.core.geometry import view_support
-
-    sup = view_support([cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((run_dir / "corrected_instances").glob("*.png"))], 200)
+    sup = _view_support_of_written_maps(run_dir)
     assert z["instance_ids"].tolist() == za["instance_ids"].tolist()
     assert np.allclose(z["instance_scores"], za["instance_scores"] * sup[za["instance_ids"]], atol=1e-6)
 
