@@ -774,7 +774,7 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
     from cues3d_ns.io.ply import read_ply
     from cues3d_ns.io.superpoints import read_superpoints
     from cues3d_ns.runs.render import dataparser_frame, project_labels
-    from cues3d_ns.runs.session import RunSession, run_dir_of
+    from cues3d_ns.runs.session import RunSession, instance_support, run_dir_of
 
     gt = Path(cmd.gt)
     classes = read_gt_classes(gt)
@@ -820,11 +820,7 @@ def evaluate_run(cmd: EvalSettings, session: Optional[RunSession] = None) -> Dic
         inst_class_arr = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else None
         if inst_class_arr is not None:
             inst_class = {int(i): int(c) for i, c in enumerate(inst_class_arr)}
-        if getattr(cmd, "instance_score", "view-support") == "view-support":
-            support = pipeline.labels.view_support(pipeline.model.config.num_instances)
-            if support is None:
-                CONSOLE.print("[yellow]The run has not reached phase 2 (no global instance IDs in its label maps): 3D AP "
-                              "scores each instance by its mean rendered probability alone")
+        support = instance_support(pipeline, getattr(cmd, "instance_score", "view-support"))
         mpu = getattr(cmd, "metres_per_unit", None) or float(getattr(pipeline.config, "metres_per_unit", 1.0))
         units_per_metre = 1.0 / float(mpu)
         test_stems = [Path(p).stem for p in pipeline.datamanager.eval_dataset._dataparser_outputs.image_filenames]

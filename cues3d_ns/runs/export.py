@@ -64,7 +64,7 @@ def export_points(cmd: ExportSettings, session: Optional[RunSession] = None) -> 
     from nerfstudio.utils.rich_utils import CONSOLE
 
     from cues3d_ns.runs.render import dataparser_frame, fused_surface_points, project_labels
-    from cues3d_ns.runs.session import RunSession
+    from cues3d_ns.runs.session import RunSession, instance_support
 
     if session is None:
         session = RunSession(cmd.load_config, test_mode="inference")
@@ -103,8 +103,7 @@ def export_points(cmd: ExportSettings, session: Optional[RunSession] = None) -> 
     inst_class = sem_state.instance_class.cpu().numpy() if sem_state.has_classes else np.zeros(pipeline.model.config.num_instances, np.int64)
     semantic = inst_class[instance]
     # The same score as cues3d eval's, so a ScanNet-layout export ranks its instances as eval's AP did.
-    support = (pipeline.labels.view_support(pipeline.model.config.num_instances)
-               if getattr(cmd, "instance_score", "view-support") == "view-support" else None)
+    support = instance_support(pipeline, getattr(cmd, "instance_score", "view-support"))
     ids, scores = instance_scores(instance, confidence, support=support)
     if cmd.format == "scannet":
         scene = cmd.scene_name or Path(pipeline.datamanager.config.dataparser.data).resolve().name

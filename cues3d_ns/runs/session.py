@@ -65,6 +65,27 @@ def run_dir_of(config_path: Path) -> Path:
     return Path(config_path).parent
 
 
+def instance_support(pipeline, instance_score: str):
+    """What ``cues3d eval`` and ``cues3d export`` multiply each instance's mean probability by (``--instance-score``):
+    the run's view support for ``view-support``, None (the probability alone) for ``probability`` and for a run that
+    has not reached phase 2 (said once on the console).
+
+    Args:
+        pipeline: the loaded run's pipeline (its ``labels`` store holds the corrected maps M̃).
+        instance_score: ``view-support`` or ``probability`` (:data:`cues3d_ns.core.geometry.InstanceScore`).
+
+    Returns:
+        (U,) float64 per instance id, or None.
+    """
+    if instance_score != "view-support":
+        return None
+    support = pipeline.labels.view_support(pipeline.model.config.num_instances)
+    if support is None:
+        CONSOLE.print("[yellow]The run has not reached phase 2 (no global instance IDs in its label maps): 3D "
+                      "instances are scored by their mean rendered probability alone")
+    return support
+
+
 class RunSession:
     """One loaded run (see module docstring).
 
