@@ -60,10 +60,12 @@ VARIANTS = [
     ("default + separating views 3, tree votes", dict(DEFAULT, rejoin_same_class="stuff", separating_views=3,
                                                        views_vote="tree")),
     ("+ rejoin same class: all", dict(DEFAULT, rejoin_same_class="all")),
+    ("default + unsupported stuff to its class", dict(DEFAULT, rejoin_same_class="stuff", unsupported_stuff="class")),
 ]
 BASE = dict(min_matches=50, min_accumulation=0.5, max_depth_gap=0.0, depth_gap_keeps_masks=False, mask_erosion=0,
             phase2_downscale=1, skip_disambiguation=False,
-            unsupported_instances="join", rejoin_same_class="off", separating_views=0, views_vote="off")
+            unsupported_instances="join", rejoin_same_class="off", separating_views=0, views_vote="off",
+            unsupported_stuff="drop")
 
 
 def gt_points(camera, gt: Path, stem: str, units_per_metre: float) -> np.ndarray:
@@ -160,6 +162,7 @@ def main() -> None:
             nan = float("nan")
             rows.append(dict(depth=depth, variant=name, masks=stats["masks"],
                              masks_without_points=stats.get("masks_without_points", 0),
+                             masks_unlabelled=stats.get("masks_unlabelled", 0),
                              groups=stats["groups"], instances=stats["instances_before_cap"],
                              ari_before=g["before"]["ari"] if g else nan, ari=g["after"]["ari"] if g else nan,
                              nmi=g["after"]["nmi"] if g else nan, gt_objects=g["after"]["num_true"] if g else 0,
@@ -169,10 +172,10 @@ def main() -> None:
     print(f"\nstep {step}, {len(cache)} views rendered once, phase-2 pixel stride "
           f"{pipeline.config.phase2_pixel_stride}; GT objects: {max(r['gt_objects'] for r in rows)}")
     # Same-view pairs (core.grouping_metrics.same_view_pairs): two objects in one instance / one object in two.
-    print(f"{'depth':<9}| {'variant':<40}| masks | no points | groups -> instances | ARI before -> after | NMI  | "
+    print(f"{'depth':<9}| {'variant':<40}| masks | no points | unlabelled | groups -> instances | ARI before -> after | NMI  | "
           f"same-view pairs merged / split")
     for r in rows:
-        print(f"{r['depth']:<9}| {r['variant']:<40}| {r['masks']:5d} | {r['masks_without_points']:9d} | "
+        print(f"{r['depth']:<9}| {r['variant']:<40}| {r['masks']:5d} | {r['masks_without_points']:9d} | {r['masks_unlabelled']:10d} | "
               f"{r['groups']:6d} -> {r['instances']:9d} | {100 * r['ari_before']:10.1f} -> {100 * r['ari']:5.1f} | "
               f"{100 * r['nmi']:.1f} | {r['merged_pairs']:6d} / {r['split_pairs']}")
     if args.output:

@@ -195,6 +195,8 @@ class Disambiguate:
     """Override what becomes of an instance seen in too few views: join its group's best-supported one, or drop its labels."""
     rejoin_same_class: Optional[Literal["off", "stuff", "all"]] = None
     """Override the last pass over instances of one semantic class across rendered groups (stuff: wall, floor, ceiling)."""
+    unsupported_stuff: Optional[Literal["drop", "class"]] = None
+    """Override what becomes of a dropped instance of a stuff class: dropped too, or the best-supported instance of its class."""
 
     def main(self) -> None:
         from cues3d_ns.runs.session import load_pipeline

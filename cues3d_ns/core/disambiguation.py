@@ -98,6 +98,7 @@ from cues3d_ns.core.view_votes import ViewSurface, kept_apart, masks_by_view, vi
 __all__ = [
     "DisambiguationStats",
     "absorb_unsupported",
+    "adopt_unsupported_stuff",
     "disambiguate",
     "disambiguate_group",
     "rejoin_same_class",
@@ -1087,10 +1088,7 @@ def rejoin_same_class(
     if kept.shape[0] == 0:
         return out
     labs, inverse = np.unique(ids[kept], return_inverse=True)
-    votes = np.zeros((labs.shape[0], int(cls.max(initial=0)) + 1), dtype=np.int64)
-    voting = cls[kept] > 0
-    np.add.at(votes, (inverse[voting], cls[kept][voting]), 1)
-    inst_class = instance_classes(votes)
+    inst_class = instance_classes(_class_votes(inverse, cls[kept], labs.shape[0]))
     if classes is not None:
         inst_class = np.where(np.isin(inst_class, np.asarray(list(classes), dtype=np.int64)), inst_class, 0)
     # The partition the rejoin pass works in: the instance's class, or the instance alone when it has none.
@@ -1168,3 +1166,84 @@ def absorb_unsupported(
         weak = [lab for lab, (views, _) in support.items() if views < min_views]
         ids[members[np.isin(ids[members], weak)]] = main if unsupported == "join" else 0
     return _renumber_keeping_zero(ids)
+
+
+def _class_votes(ids: np.ndarray, cls: np.ndarray, num_labels: int) -> np.ndarray:
+    """``(num_labels, C)`` counts of the masks of each label (0..num_labels-1) per semantic class (class 0 does not
+    vote)."""
+    votes = np.zeros((num_labels, int(cls.max(initial=0)) + 1), dtype=np.int64)
+    voting = cls > 0
+    np.add.at(votes, (ids[voting], cls[voting]), 1)
+    return votes
+
+
+def adopt_unsupported_stuff(
+    ids_before: Union[Sequence[int], np.ndarray],
+    ids: Union[Sequence[int], np.ndarray],
+    group_ids: Union[Sequence[int], np.ndarray],
+    frames: Union[Sequence[int], np.ndarray],
+    num_points: Union[Sequence[int], np.ndarray],
+    mask_classes: Union[Sequence[int], np.ndarray],
+    stuff_classes: Sequence[int],
+) -> np.ndarray:
+    """Masks of a dropped *stuff* instance take the best-supported instance of their class instead of no label.
+
+    :func:`absorb_unsupported` (``unsupported="drop"``) takes the labels of an instance seen in too few views, so
+    that a mask of wrong depth gives no pixel to another object.  For the textureless surfaces of a room that is most
+    of a class: on the tabletop room 17 of 88 ceiling masks became one-view instances (their rendered depth is
+    metres off, so nothing overlaps them) and lost their labels; phase 3 never trained those pixels, and the views
+    rendered the ceiling as a wall.  For stuff the instance is not what is scored -- PQ^scene ignores stuff IDs and
+    the ScanNet benchmark does not score wall, floor or ceiling -- while its pixels' class is; the 2D semantic maps
+    name that class.  So a dropped instance whose masks' majority class (class 0 does not vote; ties → smaller
+    class) is one of ``stuff_classes`` gives its masks the ID of the instance of that class with the most distinct
+    views (ties: most points, then the smaller ID), preferring one that shares a rendered group with it; things keep
+    ``absorb_unsupported``'s rule.  A class without any kept instance adopts nothing.
+
+    Args:
+        ids_before: per mask instance ID before ``absorb_unsupported`` (nonzero).
+        ids: per mask ID after it and any later pass (0 = dropped), e.g. :func:`rejoin_same_class`'s output.
+        group_ids: per mask rendered ID.
+        frames: per mask training view index.
+        num_points: per mask number of usable 3D points.
+        mask_classes: per mask semantic class (0 = none).
+        stuff_classes: the classes whose dropped instances are adopted (wall, floor, ceiling).
+
+    Returns:
+        ``(L,)`` int64 IDs ``1..K`` in order of first appearance (0: still dropped).
+    """
+    before = np.asarray(ids_before, dtype=np.int64).reshape(-1)
+    out = np.asarray(ids, dtype=np.int64).reshape(-1).copy()
+    gid = np.asarray(group_ids).reshape(-1)
+    fr = np.asarray(frames).reshape(-1)
+    npts = np.asarray(num_points).reshape(-1)
+    cls = np.asarray(mask_classes, dtype=np.int64).reshape(-1)
+    if not (before.shape == out.shape == gid.shape == fr.shape == npts.shape == cls.shape):
+        raise ValueError("ids_before, ids, group_ids, frames, num_points and mask_classes need one entry per mask")
+    dropped = (out == 0) & (before != 0)
+    stuff = np.asarray(list(stuff_classes), dtype=np.int64)
+    if not dropped.any() or stuff.shape[0] == 0:
+        return out
+    kept_labs, kept_inv = np.unique(out[out != 0], return_inverse=True)
+    if kept_labs.shape[0] == 0:
+        return out
+    kept = np.flatnonzero(out != 0)
+    kept_class = instance_classes(_class_votes(kept_inv, cls[kept], kept_labs.shape[0]))
+    # Support of each kept instance, as absorb_unsupported counts it: distinct views of its masks with points.
+    views = np.array([np.unique(fr[kept[(kept_inv == k) & (npts[kept] > 0)]]).shape[0]
+                      for k in range(kept_labs.shape[0])], dtype=np.int64)
+    points = np.bincount(kept_inv, weights=npts[kept], minlength=kept_labs.shape[0])
+    drop_labs, drop_inv = np.unique(before[dropped], return_inverse=True)
+    drop_idx = np.flatnonzero(dropped)
+    drop_class = instance_classes(_class_votes(drop_inv, cls[drop_idx], drop_labs.shape[0]))
+    for d in range(drop_labs.shape[0]):
+        c = drop_class[d]
+        candidates = np.flatnonzero(kept_class == c) if c > 0 and np.isin(c, stuff) else np.zeros(0, np.int64)
+        if candidates.shape[0] == 0:
+            continue
+        members = drop_idx[drop_inv == d]
+        groups = np.unique(gid[members])
+        near = [k for k in candidates.tolist() if np.isin(gid[kept[kept_inv == k]], groups).any()]
+        pool = near or candidates.tolist()
+        best = min(pool, key=lambda k: (-views[k], -points[k], kept_labs[k]))
+        out[members] = kept_labs[best]
+    return _renumber_keeping_zero(out)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple, Type
+from typing import Dict, List, Literal, NamedTuple, Optional, Tuple, Type
 
 import cv2
 import numpy as np
@@ -29,7 +29,13 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils import writer
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from cues3d_ns.core.disambiguation import absorb_unsupported, disambiguate, rejoin_same_class, rejoin_within_groups
+from cues3d_ns.core.disambiguation import (
+    absorb_unsupported,
+    adopt_unsupported_stuff,
+    disambiguate,
+    rejoin_same_class,
+    rejoin_within_groups,
+)
 from cues3d_ns.core.geometry import camera_intrinsics
 from cues3d_ns.core.grouping_metrics import grouping_scores, same_view_pairs, unlabelled_as_singletons
 from cues3d_ns.core.mask_extraction import (
@@ -63,6 +69,14 @@ from cues3d_ns.method.voting import read_semantic_maps, save_vote_result, semant
 
 PHASE2_VIEWS_FILE = "phase2_views.png"
 """Run-folder image of a few training views: rendered RGB | rendered IDs M̂ | corrected IDs M̃."""
+
+
+class MaskClasses(NamedTuple):
+    """What phase 2's class-aware passes read from the scene's 2D semantic maps (``mask_semantic_classes``)."""
+
+    per_mask: np.ndarray  # (L,) each mask's majority class (0 = none)
+    compared: Optional[List[int]]  # the classes rejoin-same-class compares (None: every class)
+    stuff: List[int]  # the stuff classes (wall, floor, ceiling) of classes.txt, for unsupported-stuff
 
 
 @dataclass
@@ -102,6 +116,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """An instance seen in fewer distinct training views (masks without a usable 3D point: none) has no multi-view evidence: unsupported-instances says what becomes of it (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
     unsupported_instances: Literal["join", "drop"] = "drop"
     """What becomes of an instance seen in fewer than min-views-per-instance views: 'drop' its masks' labels (left out of phase 3's cross-entropy, like masks without a valid pixel: a mask of wrong depth then gives no pixel to another object of its group), or 'join' its group's best-supported instance (beyond the paper; measured under Results)."""
+    unsupported_stuff: Literal["drop", "class"] = "drop"
+    """With unsupported-instances drop: 'class' gives a dropped instance whose masks' majority class in the scene's 2D semantic maps is stuff (wall, floor, ceiling) the best-supported instance of that class (its rendered group's first), so a textureless ceiling whose depth matches nothing keeps its pixels' class in phase 3; things are dropped as before; 'drop': every one is dropped (skipped without semantics/ + classes.txt; beyond the paper; README Results)."""
     metres_per_unit: float = 1.0
     """Metres per unit of the input poses, for threshold-units metres (1 for ScanNet/ScanNet++/Replica; COLMAP's scale is arbitrary)."""
     min_accumulation: float = 0.5
@@ -305,14 +321,13 @@ class Cues3DPipeline(VanillaPipeline):
             safe_io.write_image(Path(out) / PHASE2_VIEWS_FILE, cv2.cvtColor(grid, cv2.COLOR_RGB2BGR),
                                 what="phase-2 preview")
 
-    def disambiguate_masks(self, masks: MaskSet, mask_classes: Optional[Tuple[np.ndarray, Optional[List[int]]]] = None
-                           ) -> np.ndarray:
+    def disambiguate_masks(self, masks: MaskSet, mask_classes: Optional[MaskClasses] = None) -> np.ndarray:
         """Global instance ID per mask (or the rendered group ID itself for the ablation).
 
         Args:
             masks: the 3D masks.
-            mask_classes: per mask semantic class and the classes to compare (``mask_semantic_classes``), for
-                rejoin-same-class; None = off.
+            mask_classes: per mask semantic class, the classes rejoin-same-class compares and the stuff classes
+                (``mask_semantic_classes``), for rejoin-same-class and unsupported-stuff; None = both off.
         """
         if self.config.skip_disambiguation:
             return np.asarray(masks.group_ids, dtype=np.int64)
@@ -330,26 +345,32 @@ class Cues3DPipeline(VanillaPipeline):
             ids = rejoin_within_groups(masks.points, groups, ids, **units, min_matches=self.config.rejoin_min_matches,
                                        frames=masks.frame, separating_views=k, mask_ids=masks.mask_id,
                                        surfaces=masks.surfaces if vote != "off" else None)
-        ids = absorb_unsupported(ids, groups, masks.frame, [len(p) for p in masks.points],
-                                 min_views=self.config.min_views_per_instance,
+        num_points = [len(p) for p in masks.points]
+        before_drop = ids
+        ids = absorb_unsupported(ids, groups, masks.frame, num_points, min_views=self.config.min_views_per_instance,
                                  unsupported=self.config.unsupported_instances)
-        if mask_classes is not None:  # after min-views: an instance it dropped has no label to give
-            per_mask, compared = mask_classes
-            ids = rejoin_same_class(masks.points, ids, per_mask, **units, min_matches=self.config.rejoin_min_matches,
-                                    classes=compared)
+        if mask_classes is not None and self.config.rejoin_same_class != "off":
+            # after min-views: an instance it dropped has no label to give
+            ids = rejoin_same_class(masks.points, ids, mask_classes.per_mask, **units,
+                                    min_matches=self.config.rejoin_min_matches, classes=mask_classes.compared)
+        if mask_classes is not None and self.config.unsupported_stuff == "class":
+            # last: the stuff instance it adopts into is the one rejoin-same-class has made whole
+            ids = adopt_unsupported_stuff(before_drop, ids, groups, masks.frame, num_points, mask_classes.per_mask,
+                                          mask_classes.stuff)
         return ids
 
     def mask_semantic_classes(self, masks: MaskSet, mask_maps: List[np.ndarray], which: str = "all"
-                              ) -> Optional[Tuple[np.ndarray, Optional[List[int]]]]:
-        """Each mask's majority class in the scene's 2D semantic maps and the classes rejoin-same-class compares
-        (``which``: 'stuff' or 'all'), or None without semantics/ + classes.txt."""
+                              ) -> Optional[MaskClasses]:
+        """Each mask's majority class in the scene's 2D semantic maps, the classes rejoin-same-class compares
+        (``which``: 'stuff' or 'all') and the stuff classes, or None without semantics/ + classes.txt."""
         sources = semantic_sources(self)
         if sources is None:
             CONSOLE.print("rejoin-same-class: the scene has no semantics/ + classes.txt; phase 2 skips that pass.")
             return None
         semantic_maps, names = read_semantic_maps(sources, [m.shape for m in mask_maps])
         per_mask = mask_classes(mask_maps, semantic_maps, masks.frame, masks.mask_id, num_classes=len(names))
-        return per_mask, (stuff_class_ids(names) if which == "stuff" else None)
+        stuff = stuff_class_ids(names)
+        return MaskClasses(per_mask, stuff if which == "stuff" else None, stuff)
 
     @torch.no_grad()
     def run_phase2(self, step: int = 0, output_dir: Optional[Path] = None, apply: bool = True,
@@ -372,7 +393,8 @@ class Cues3DPipeline(VanillaPipeline):
         masks, previews = self.extract_masks(old_maps)
         t1 = time.perf_counter()
         classes = None
-        if self.config.rejoin_same_class != "off" and not self.config.skip_disambiguation:
+        wants_classes = self.config.rejoin_same_class != "off" or self.config.unsupported_stuff == "class"
+        if wants_classes and not self.config.skip_disambiguation:
             classes = self.mask_semantic_classes(masks, old_maps, self.config.rejoin_same_class)
         new_ids = self.disambiguate_masks(masks, classes)
         t2 = time.perf_counter()

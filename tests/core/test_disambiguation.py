@@ -7,6 +7,7 @@ from scipy.spatial import cKDTree
 from cues3d_ns.core.disambiguation import (
     DisambiguationStats,
     absorb_unsupported,
+    adopt_unsupported_stuff,
     disambiguate,
     disambiguate_group,
     rejoin_same_class,
@@ -523,6 +524,39 @@ def test_absorb_unsupported_drop_leaves_single_view_instances_unlabelled():
                                   [1, 1, 1, 2, 3, 4])
     with pytest.raises(ValueError, match="unsupported"):
         absorb_unsupported(ids, groups, frames, npts, unsupported="keep")
+
+def test_adopt_unsupported_stuff_gives_dropped_stuff_its_class():
+    """Masks 0-7: a ceiling seen in views 0-2 (instance 1, rendered group 5), a second ceiling instance seen in views
+    3-7 (instance 2, group 6: the better supported), a wall (instance 3, group 5), and four one-view instances that
+    min-views dropped: a ceiling fragment of group 5, a ceiling fragment of group 9 (no ceiling there), a cup (a
+    thing) and a mask without any class vote. Each dropped stuff fragment joins its class: group 5's ceiling
+    (its own group first, although group 6's has more views), group 9's the best-supported ceiling of the scene;
+    the cup and the unclassed mask stay dropped, as does a floor fragment when no floor instance is kept."""
+    before = np.array([1, 1, 1, 2, 2, 2, 2, 2, 3, 3, 4, 5, 6, 7])
+    after = np.array([1, 1, 1, 2, 2, 2, 2, 2, 3, 3, 0, 0, 0, 0])
+    groups = np.array([5, 5, 5, 6, 6, 6, 6, 6, 5, 5, 5, 9, 5, 5])
+    frames = np.array([0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 4, 5, 6, 7])
+    npts = np.full(14, 10)
+    CEILING, WALL, CUP = 3, 1, 14
+    classes = np.array([CEILING] * 8 + [WALL, WALL, CEILING, CEILING, CUP, 0])
+    out = adopt_unsupported_stuff(before, after, groups, frames, npts, classes, stuff_classes=[1, 2, 3])
+    np.testing.assert_array_equal(out, [1, 1, 1, 2, 2, 2, 2, 2, 3, 3, 1, 2, 0, 0])
+    # Not a stuff class: nothing adopted (IDs unchanged).
+    np.testing.assert_array_equal(adopt_unsupported_stuff(before, after, groups, frames, npts, classes, [1, 2]), after)
+    # The adopting instance is the one with most views: group 5 holding two ceilings, the one seen in 3 views (not 2).
+    after2 = after.copy()
+    after2[8:10] = 4  # the wall masks turn into a ceiling instance seen in views 0, 1 only
+    classes2 = classes.copy()
+    classes2[8:10] = CEILING
+    np.testing.assert_array_equal(adopt_unsupported_stuff(before, after2, groups, frames, npts, classes2, [3])[10], 1)
+    # No kept instance of the class (two floor fragments, no floor instance): they stay dropped.
+    floor_frags = classes.copy()
+    floor_frags[10:12] = 2
+    np.testing.assert_array_equal(adopt_unsupported_stuff(before, after, groups, frames, npts, floor_frags, [1, 2, 3]),
+                                  after)
+    with pytest.raises(ValueError, match="one entry per mask"):
+        adopt_unsupported_stuff(before, after[:3], groups, frames, npts, classes, [3])
+
 
 def test_absorb_picks_the_instance_with_most_views_then_points():
     ids = np.array([1, 1, 2, 2, 3])

@@ -257,6 +257,34 @@ def test_unsupported_instances_reach_phase_2(monkeypatch):
     np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 1])
 
 
+def test_unsupported_stuff_reaches_phase_2():
+    """--pipeline.unsupported-stuff class: the dropped one-view instance of test_unsupported_instances_reach_phase_2
+    takes the wall's ID when its masks vote for a stuff class (the wall's), and stays dropped when they vote for a
+    thing or when the option is off (the default, 'drop')."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from cues3d_ns.core.mask_extraction import MaskSet
+    from cues3d_ns.method import pipeline as pl
+
+    config = pl.Cues3DPipelineConfig()
+    assert config.unsupported_stuff == "drop"
+    wall = np.stack(np.meshgrid(np.linspace(0, 1, 20), np.linspace(0, 1, 20), [0.0]), -1).reshape(-1, 3)
+    masks = MaskSet(points=[wall.astype(np.float32), (wall + [0.02, 0, 0]).astype(np.float32),
+                            (wall + [10, 0, 0]).astype(np.float32)],
+                    group_ids=[1, 1, 1], frame=[0, 1, 2], mask_id=[1, 1, 1], area=[400, 400, 400])
+    fake = SimpleNamespace(config=config, threshold_scale=lambda: 1.0)
+    stuff_fragment = pl.MaskClasses(np.array([1, 1, 1]), [1], [1])
+    thing_fragment = pl.MaskClasses(np.array([1, 1, 4]), [1], [1])
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, stuff_fragment), [1, 1, 0])
+    config.unsupported_stuff = "class"
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, stuff_fragment), [1, 1, 1])
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, thing_fragment), [1, 1, 0])
+    config.rejoin_same_class = "off"  # the adoption does not need the rejoin pass
+    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, stuff_fragment), [1, 1, 1])
+
+
 def test_rejoin_same_class_reaches_phase_2():
     """With mask classes (what --pipeline.rejoin-same-class computes from the scene's semantic maps) two instances
     of different rendered groups that overlap and vote for one class become one; without, the groups stay apart;
@@ -276,13 +304,17 @@ def test_rejoin_same_class_reaches_phase_2():
                     group_ids=[1, 1, 2, 2], frame=[0, 1, 2, 3], mask_id=[1, 1, 1, 1], area=[400] * 4)
     fake = SimpleNamespace(config=config, threshold_scale=lambda: 1.0)
     np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks), [1, 1, 2, 2])
-    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, (np.array([2, 2, 2, 2]), None)),
-                                  [1, 1, 1, 1])
-    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, (np.array([2, 2, 3, 3]), None)),
-                                  [1, 1, 2, 2])
+    np.testing.assert_array_equal(
+        pl.Cues3DPipeline.disambiguate_masks(fake, masks, pl.MaskClasses(np.array([2, 2, 2, 2]), None, [])), [1, 1, 1, 1])
+    np.testing.assert_array_equal(
+        pl.Cues3DPipeline.disambiguate_masks(fake, masks, pl.MaskClasses(np.array([2, 2, 3, 3]), None, [])), [1, 1, 2, 2])
     # 'stuff' passes the stuff classes: class 2 is compared only when it is one of them
-    np.testing.assert_array_equal(pl.Cues3DPipeline.disambiguate_masks(fake, masks, (np.array([2, 2, 2, 2]), [1, 3])),
-                                  [1, 1, 2, 2])
+    np.testing.assert_array_equal(
+        pl.Cues3DPipeline.disambiguate_masks(fake, masks, pl.MaskClasses(np.array([2, 2, 2, 2]), [1, 3], [1, 3])),
+        [1, 1, 2, 2])
+    config.rejoin_same_class = "off"  # the classes are there, the pass is not
+    np.testing.assert_array_equal(
+        pl.Cues3DPipeline.disambiguate_masks(fake, masks, pl.MaskClasses(np.array([2, 2, 2, 2]), None, [])), [1, 1, 2, 2])
 
 
 def test_mask_semantic_classes_reads_the_scenes_semantic_maps(tmp_path):
@@ -306,7 +338,7 @@ def test_mask_semantic_classes_reads_the_scenes_semantic_maps(tmp_path):
     cv2.imwrite(str(tmp_path / "semantics" / "a.png"), np.array([[2, 2, 1, 0]] * 2, np.uint8))
     cv2.imwrite(str(tmp_path / "semantics" / "b.png"), np.array([[1, 2, 2, 0]] * 2, np.uint8))
     (tmp_path / "classes.txt").write_text("unlabeled\nfloor\nchair\n")
-    per_mask, compared = pl.Cues3DPipeline.mask_semantic_classes(fake, masks, maps)
+    per_mask, compared, stuff = pl.Cues3DPipeline.mask_semantic_classes(fake, masks, maps)
     np.testing.assert_array_equal(per_mask, [2, 1, 2])
-    assert compared is None
-    assert pl.Cues3DPipeline.mask_semantic_classes(fake, masks, maps, "stuff")[1] == [1]  # floor
+    assert compared is None and stuff == [1]  # 'all' compares every class; the stuff list is always there
+    assert pl.Cues3DPipeline.mask_semantic_classes(fake, masks, maps, "stuff").compared == [1]  # floor
