@@ -375,7 +375,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--phase2-pixel-stride",
                 "2", "--output", out])
     rows = json.loads(out.read_text())
-    assert len(rows) == 52 and {r["depth"] for r in rows} == {"rendered", "gt"}
+    assert len(rows) == 54 and {r["depth"] for r in rows} == {"rendered", "gt"}
     assert "10 views rendered once, phase-2 pixel stride 2;" in proc.stdout
     assert "same-view pairs merged / split" in proc.stdout
     assert all(isinstance(r["merged_pairs"], int) and r["merged_pairs"] >= 0 and r["split_pairs"] >= 0 for r in rows)
@@ -391,6 +391,11 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     for depth in ("rendered", "gt"):
         for mode in ("stuff (default)", "all"):
             assert by[(depth, f"+ rejoin same class: {mode}")]["instances"] <= by[(depth, "+ unsupported instances dropped")]["instances"]
+    # unsupported stuff adopted by its class: only masks the default leaves unlabelled change, into kept instances
+    for depth in ("rendered", "gt"):
+        adopt = by[(depth, "default + unsupported stuff to its class")]
+        default = by[(depth, "+ rejoin same class: stuff (default)")]
+        assert adopt["masks_unlabelled"] <= default["masks_unlabelled"] and adopt["instances"] == default["instances"]
     # keeping the masks the depth-gap test empties: exactly the masks of the opacity test alone keep points
     for depth in ("rendered", "gt"):
         kept = by[(depth, "default + depth gap <= 2 tau_d, emptied masks kept")]["masks"]
