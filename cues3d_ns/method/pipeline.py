@@ -365,7 +365,8 @@ class Cues3DPipeline(VanillaPipeline):
         (``which``: 'stuff' or 'all') and the stuff classes, or None without semantics/ + classes.txt."""
         sources = semantic_sources(self)
         if sources is None:
-            CONSOLE.print("rejoin-same-class: the scene has no semantics/ + classes.txt; phase 2 skips that pass.")
+            CONSOLE.print("rejoin-same-class / unsupported-stuff: the scene has no semantics/ + classes.txt; phase 2 "
+                          "skips those passes.")
             return None
         semantic_maps, names = read_semantic_maps(sources, [m.shape for m in mask_maps])
         per_mask = mask_classes(mask_maps, semantic_maps, masks.frame, masks.mask_id, num_classes=len(names))
