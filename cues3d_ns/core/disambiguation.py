@@ -1107,6 +1107,21 @@ def _renumber_keeping_zero(ids: np.ndarray) -> np.ndarray:
     return out
 
 
+def _support(ids: np.ndarray, frames: np.ndarray, num_points: np.ndarray) -> Dict[int, Tuple[int, int]]:
+    """Per label of ``ids`` (one entry per mask): (distinct views of its masks that have a usable point, its points)
+    -- the multi-view evidence min-views counts."""
+    support = {}
+    for lab in np.unique(ids).tolist():
+        m = ids == lab
+        support[lab] = (int(np.unique(frames[m & (num_points > 0)]).shape[0]), int(num_points[m].sum()))
+    return support
+
+
+def _best_supported(labels: Sequence[int], support: Dict[int, Tuple[int, int]]) -> int:
+    """The label with the most views, then the most points, then the smaller label."""
+    return min(labels, key=lambda lab: (-support[lab][0], -support[lab][1], lab))
+
+
 def absorb_unsupported(
     ids: Union[Sequence[int], np.ndarray],
     group_ids: Union[Sequence[int], np.ndarray],
@@ -1154,15 +1169,11 @@ def absorb_unsupported(
         return _first_appearance_ids(ids)
     for g in np.unique(gid):
         members = np.flatnonzero(gid == g)
-        support = {}
-        for lab in np.unique(ids[members]).tolist():
-            m = members[ids[members] == lab]
-            seen = m[npts[m] > 0]
-            support[lab] = (int(np.unique(fr[seen]).shape[0]), int(npts[m].sum()))
+        support = _support(ids[members], fr[members], npts[members])
         strong = [lab for lab, (views, _) in support.items() if views >= min_views]
         if not strong:
             continue
-        main = min(strong, key=lambda lab: (-support[lab][0], -support[lab][1], lab))
+        main = _best_supported(strong, support)
         weak = [lab for lab, (views, _) in support.items() if views < min_views]
         ids[members[np.isin(ids[members], weak)]] = main if unsupported == "join" else 0
     return _renumber_keeping_zero(ids)
@@ -1223,27 +1234,22 @@ def adopt_unsupported_stuff(
     stuff = np.asarray(list(stuff_classes), dtype=np.int64)
     if not dropped.any() or stuff.shape[0] == 0:
         return out
-    kept_labs, kept_inv = np.unique(out[out != 0], return_inverse=True)
-    if kept_labs.shape[0] == 0:
-        return out
     kept = np.flatnonzero(out != 0)
+    if kept.shape[0] == 0:
+        return out
+    kept_labs, kept_inv = np.unique(out[kept], return_inverse=True)
     kept_class = instance_classes(_class_votes(kept_inv, cls[kept], kept_labs.shape[0]))
-    # Support of each kept instance, as absorb_unsupported counts it: distinct views of its masks with points.
-    views = np.array([np.unique(fr[kept[(kept_inv == k) & (npts[kept] > 0)]]).shape[0]
-                      for k in range(kept_labs.shape[0])], dtype=np.int64)
-    points = np.bincount(kept_inv, weights=npts[kept], minlength=kept_labs.shape[0])
+    support = _support(out[kept], fr[kept], npts[kept])  # as absorb_unsupported counts it
     drop_labs, drop_inv = np.unique(before[dropped], return_inverse=True)
     drop_idx = np.flatnonzero(dropped)
     drop_class = instance_classes(_class_votes(drop_inv, cls[drop_idx], drop_labs.shape[0]))
     for d in range(drop_labs.shape[0]):
         c = drop_class[d]
-        candidates = np.flatnonzero(kept_class == c) if c > 0 and np.isin(c, stuff) else np.zeros(0, np.int64)
-        if candidates.shape[0] == 0:
+        candidates = kept_labs[kept_class == c].tolist() if c > 0 and np.isin(c, stuff) else []
+        if not candidates:
             continue
         members = drop_idx[drop_inv == d]
         groups = np.unique(gid[members])
-        near = [k for k in candidates.tolist() if np.isin(gid[kept[kept_inv == k]], groups).any()]
-        pool = near or candidates.tolist()
-        best = min(pool, key=lambda k: (-views[k], -points[k], kept_labs[k]))
-        out[members] = kept_labs[best]
+        near = [lab for lab in candidates if np.isin(gid[kept[out[kept] == lab]], groups).any()]
+        out[members] = _best_supported(near or candidates, support)
     return _renumber_keeping_zero(out)
