@@ -116,8 +116,8 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """An instance seen in fewer distinct training views (masks without a usable 3D point: none) has no multi-view evidence: unsupported-instances says what becomes of it (beyond the paper; 1 = off, every unmatched mask stays an instance)."""
     unsupported_instances: Literal["join", "drop"] = "drop"
     """What becomes of an instance seen in fewer than min-views-per-instance views: 'drop' its masks' labels (left out of phase 3's cross-entropy, like masks without a valid pixel: a mask of wrong depth then gives no pixel to another object of its group), or 'join' its group's best-supported instance (beyond the paper; measured under Results)."""
-    unsupported_stuff: Literal["drop", "class"] = "drop"
-    """With unsupported-instances drop: 'class' gives a dropped instance whose masks' majority class in the scene's 2D semantic maps is stuff (wall, floor, ceiling) the best-supported instance of that class (its rendered group's first), so a textureless ceiling whose depth matches nothing keeps its pixels' class in phase 3; things are dropped as before; 'drop': every one is dropped (skipped without semantics/ + classes.txt; beyond the paper; README Results)."""
+    unsupported_stuff: Literal["drop", "class"] = "class"
+    """With unsupported-instances drop: 'class' gives a dropped instance whose masks' majority class in the scene's 2D semantic maps is stuff (wall, floor, ceiling) the best-supported instance of that class (its rendered group's first), so a textureless ceiling whose depth matches nothing keeps its pixels' class in phase 3 (the default since session 24: eleven resumed pairs, README Results); things are dropped as before; 'drop': every one is dropped, the rule before (skipped without semantics/ + classes.txt; beyond the paper)."""
     metres_per_unit: float = 1.0
     """Metres per unit of the input poses, for threshold-units metres (1 for ScanNet/ScanNet++/Replica; COLMAP's scale is arbitrary)."""
     min_accumulation: float = 0.5

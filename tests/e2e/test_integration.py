@@ -389,13 +389,13 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     assert ("gt", "default + separating views 2, tree votes") in by
     # the last pass only ever joins (same points, same masks): never more instances than without it
     for depth in ("rendered", "gt"):
-        for mode in ("stuff (default)", "all"):
+        for mode in ("stuff", "all"):
             assert by[(depth, f"+ rejoin same class: {mode}")]["instances"] <= by[(depth, "+ unsupported instances dropped")]["instances"]
     # unsupported stuff adopted by its class: only masks the default leaves unlabelled change, into kept instances
     for depth in ("rendered", "gt"):
-        adopt = by[(depth, "default + unsupported stuff to its class")]
-        default = by[(depth, "+ rejoin same class: stuff (default)")]
-        assert adopt["masks_unlabelled"] <= default["masks_unlabelled"] and adopt["instances"] == default["instances"]
+        adopt = by[(depth, "+ unsupported stuff to its class (default)")]
+        dropped = by[(depth, "+ rejoin same class: stuff")]
+        assert adopt["masks_unlabelled"] <= dropped["masks_unlabelled"] and adopt["instances"] == dropped["instances"]
     # keeping the masks the depth-gap test empties: exactly the masks of the opacity test alone keep points
     for depth in ("rendered", "gt"):
         kept = by[(depth, "default + depth gap <= 2 tau_d, emptied masks kept")]["masks"]

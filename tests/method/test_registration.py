@@ -259,8 +259,8 @@ def test_unsupported_instances_reach_phase_2(monkeypatch):
 
 def test_unsupported_stuff_reaches_phase_2():
     """--pipeline.unsupported-stuff class: the dropped one-view instance of test_unsupported_instances_reach_phase_2
-    takes the wall's ID when its masks vote for a stuff class (the wall's), and stays dropped when they vote for a
-    thing or when the option is off (the default, 'drop')."""
+    takes the wall's ID when its masks vote for a stuff class (the wall's; 'class', the default), and stays dropped
+    when they vote for a thing or with 'drop'."""
     from types import SimpleNamespace
 
     import numpy as np
@@ -269,7 +269,8 @@ def test_unsupported_stuff_reaches_phase_2():
     from cues3d_ns.method import pipeline as pl
 
     config = pl.Cues3DPipelineConfig()
-    assert config.unsupported_stuff == "drop"
+    assert config.unsupported_stuff == "class"  # the default (README Results, session 24)
+    config.unsupported_stuff = "drop"
     wall = np.stack(np.meshgrid(np.linspace(0, 1, 20), np.linspace(0, 1, 20), [0.0]), -1).reshape(-1, 3)
     masks = MaskSet(points=[wall.astype(np.float32), (wall + [0.02, 0, 0]).astype(np.float32),
                             (wall + [10, 0, 0]).astype(np.float32)],
