@@ -391,7 +391,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     for depth in ("rendered", "gt"):
         for mode in ("stuff", "all"):
             assert by[(depth, f"+ rejoin same class: {mode}")]["instances"] <= by[(depth, "+ unsupported instances dropped")]["instances"]
-    # unsupported stuff adopted by its class: only masks the default leaves unlabelled change, into kept instances
+    # unsupported stuff adopted by its class: only masks `drop` leaves unlabelled change, into kept instances
     for depth in ("rendered", "gt"):
         adopt = by[(depth, "+ unsupported stuff to its class (default)")]
         dropped = by[(depth, "+ rejoin same class: stuff")]
