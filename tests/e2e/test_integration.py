@@ -315,6 +315,24 @@ def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained, scen
     assert objects and all(len(line.split("|")) == 6 for line in objects)
 
 
+def test_phase3_targets_benchmark_counts_every_thing_pixel(trained, scene):
+    """The README's `python benchmarks/phase3_targets.py --load-config RUN/config.yml` on the tiny run: one row per
+    GT thing, smallest first; its own / other / no-target pixels never exceed its pixels and the recall is a share."""
+    run_dir, _ = trained
+    script = Path(__file__).parents[2] / "benchmarks" / "phase3_targets.py"
+    proc = run([sys.executable, script, "--load-config", run_dir / "config.yml"])
+    header = next(line for line in proc.stdout.splitlines() if line.strip().startswith("GT thing |"))
+    lines = [line.split("|") for line in proc.stdout.split(header, 1)[1].strip().splitlines()]
+    assert lines and all(len(cells) == 5 for cells in lines)
+    pixels = [int(cells[1]) for cells in lines]
+    assert pixels == sorted(pixels) and pixels[0] > 0
+    for cells in lines:
+        own, other, none = (int(re.match(r"\s*(\d+)", c).group(1)) for c in cells[2].split("/"))
+        rendered_own, rendered_other = (int(c) for c in cells[3].split("/"))
+        assert own + other + none <= int(cells[1]) and rendered_own + rendered_other <= int(cells[1])
+        assert 0.0 <= float(cells[4]) <= 1.0
+
+
 def test_instance_scores_benchmark_matches_cues3d_eval(trained, scene, tmp_path):
     """The README's `python benchmarks/instance_scores.py --load-config RUN/config.yml --gt SCENE/gt` on the tiny run:
     one row per score, AP <= AP50 <= AP25, and its `views x prob` row is what `cues3d eval --protocol sensor-depth`

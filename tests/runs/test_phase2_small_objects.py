@@ -1,20 +1,15 @@
 """benchmarks/phase2_small_objects.py on a hand-made two-view run: masks → GT owners, splits and merges counted."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[2]
+from benchmark_scripts import load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("phase2_small_objects", ROOT / "benchmarks" / "phase2_small_objects.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("phase2_small_objects")
 
 
 def _scene(tmp_path: Path) -> Path:
