@@ -27,24 +27,34 @@ from typing import Dict, Iterable, List, Tuple
 import numpy as np
 
 
-def count_pairs(views: Iterable[Tuple[np.ndarray, np.ndarray, np.ndarray]], num_gt: int, num_ids: int):
+def add_pairs(counts: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """``counts`` with one added per (row, column) pair, grown to the largest row seen (columns are fixed)."""
+    rows, cols = np.asarray(rows, np.int64).ravel(), np.asarray(cols, np.int64).ravel()
+    height = max(len(counts), int(rows.max(initial=-1)) + 1)
+    if height > len(counts):
+        counts = np.concatenate([counts, np.zeros((height - len(counts), counts.shape[1]), counts.dtype)])
+    np.add.at(counts, (rows, cols), 1)
+    return counts
+
+
+def count_pairs(views: Iterable[Tuple[np.ndarray, np.ndarray, np.ndarray]], num_ids: int):
     """Per (GT object, ID): target pixels, rendered pixels and target pixels rendered with that ID.
+
+    The views are consumed one at a time (a generator keeps one view's maps in memory, not the run's).
 
     Args:
         views: per training view (GT instance map, M̃ target map, rendered instance map), equal shapes.
-        num_gt: one more than the largest GT object ID.
-        num_ids: one more than the largest instance ID in targets and renders.
+        num_ids: one more than the largest instance ID in targets and renders (the model's U).
     """
-    target = np.zeros((num_gt, num_ids), np.int64)
-    rendered = np.zeros((num_gt, num_ids), np.int64)
-    hit = np.zeros((num_gt, num_ids), np.int64)
+    target, rendered, hit = (np.zeros((0, num_ids), np.int64) for _ in range(3))
     for gt, tgt, ren in views:
         g, t, r = (np.asarray(a, np.int64).ravel() for a in (gt, tgt, ren))
-        np.add.at(target, (g, t), 1)
-        np.add.at(rendered, (g, r), 1)
+        target = add_pairs(target, g, t)
+        rendered = add_pairs(rendered, g, r)
         same = t == r
-        np.add.at(hit, (g[same], t[same]), 1)
-    return target, rendered, hit
+        hit = add_pairs(hit, g[same], t[same])
+    rows = max(len(target), len(rendered), len(hit))
+    return tuple(np.pad(a, ((0, rows - len(a)), (0, 0))) for a in (target, rendered, hit))
 
 
 def target_rows(target: np.ndarray, rendered: np.ndarray, hit: np.ndarray, things: List[int],
@@ -94,27 +104,32 @@ def main() -> None:
         sys.exit(f"{maps_dir}: no corrected maps (train with --pipeline.save-corrected-maps True)")
     config, pipeline, step = load_pipeline(args.load_config, test_mode="test")
     gt = args.gt or Path(config.pipeline.datamanager.data) / "gt"
-    thing_classes = set(thing_class_ids(read_gt_classes(gt)))
+    classes = read_gt_classes(gt)
+    thing_classes = set(thing_class_ids(classes))
     names = read_gt_instance_names(gt)
 
-    views, thing_of = [], {}
-    for fr in render_frames(pipeline, "train", 0.0, description="Rendering the training views"):
-        h, w = fr.instance.shape
-        gi_path = gt / layout.GT_INSTANCE_DIR / f"{fr.stem}.png"
-        gs_path = gt / layout.GT_SEMANTIC_DIR / f"{fr.stem}.png"
-        t_path = maps_dir / f"{fr.stem}.png"
-        gi = label_io.fit_to_camera(label_io.read_label_map(gi_path, "GT instance map"), h, w, gi_path).astype(np.int64)
-        gs = label_io.fit_to_camera(label_io.read_label_map(gs_path, "GT semantic map"), h, w, gs_path).astype(np.int64)
-        tgt = label_io.fit_to_camera(label_io.read_label_map(t_path, "corrected map"), h, w, t_path).astype(np.int64)
-        for o in np.unique(gi[gi > 0]):
-            thing_of.setdefault(int(o), int(np.bincount(gs[gi == o]).argmax()) in thing_classes)
-        views.append((gi, tgt, fr.instance.astype(np.int64)))
-    num_gt = 1 + max(int(v[0].max(initial=0)) for v in views)
-    num_ids = 1 + max(max(int(v[1].max(initial=0)), int(v[2].max(initial=0))) for v in views)
-    counts = count_pairs(views, num_gt, num_ids)
-    rows = target_rows(*counts, [o for o, thing in thing_of.items() if thing], names, args.max_pixels)
+    num_ids = pipeline.model.config.num_instances
+    semantic = np.zeros((0, 1 + max(int(c["id"]) for c in classes)), np.int64)  # GT object x GT class: pixels
 
-    print(f"step {step}, {len(views)} training views; pixels per GT thing, smallest first")
+    def views():
+        nonlocal semantic
+        for fr in render_frames(pipeline, "train", 0.0, description="Rendering the training views"):
+            h, w = fr.instance.shape
+            maps = {}
+            for key, folder, what in (("gt", gt / layout.GT_INSTANCE_DIR, "GT instance map"),
+                                      ("sem", gt / layout.GT_SEMANTIC_DIR, "GT semantic map"),
+                                      ("target", maps_dir, "corrected map")):
+                path = folder / f"{fr.stem}.png"
+                maps[key] = label_io.fit_to_camera(label_io.read_label_map(path, what), h, w, path).astype(np.int64)
+            semantic = add_pairs(semantic, maps["gt"], maps["sem"])
+            yield maps["gt"], maps["target"], fr.instance
+
+    counts = count_pairs(views(), num_ids)
+    # a GT object is a thing when its majority class over all its pixels is one (ties: the smaller class)
+    things = [o for o in range(1, len(semantic)) if semantic[o].any() and int(semantic[o].argmax()) in thing_classes]
+    rows = target_rows(*counts, things, names, args.max_pixels)
+
+    print(f"step {step}, {len(pipeline.datamanager.train_dataset)} training views; pixels per GT thing, smallest first")
     print(f"{'GT thing':>14} | pixels | target: own / other (its owner) / none | rendered: own / other | recall")
     for r in rows:
         other = f"{r['target_other']} ({r['other_owner']})" if r["other_id"] else "0"

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from benchmark_scripts import load_benchmark
 from scipy.spatial import cKDTree
 
 from cues3d_ns.core.disambiguation import (
@@ -282,13 +283,7 @@ def test_outliers_take_the_sorting_path_with_the_same_result():
 
 def test_matches_the_straightforward_reference():
     """Same IDs as the loop-and-dict implementation of Alg. 1 in benchmarks/ on a small scene."""
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "disambiguation.py"
-    spec = importlib.util.spec_from_file_location("_bench_disambiguation", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark("disambiguation")
     pts, gids, tids = bench.make_scene(
         views=12, point_scale=0.01, groups=12, multi_groups=6, seen_once=6, seed=3
     )
@@ -302,15 +297,9 @@ def test_benchmark_surfaces_hold_each_masks_points_on_its_own_mask():
     """benchmarks/disambiguation.py --views-vote times the vote on per-frame surfaces it z-buffers itself: they must
     be in the masks' frame and camera convention (seen from its view, a mask's visible points lie on its own mask),
     and the vote must then leave the benchmark's far-apart look-alikes as the tree alone groups them."""
-    import importlib.util
-    import pathlib
-
     from cues3d_ns.core.geometry import visible_pixels
 
-    path = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "disambiguation.py"
-    spec = importlib.util.spec_from_file_location("_bench_disambiguation", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark("disambiguation")
     pts, gids, _, frames, dirs, centres = bench.make_scene(views=12, point_scale=0.01, groups=12, multi_groups=6,
                                                            seen_once=6, seed=3, with_frames=True, with_views=True)
     mids, surfaces = bench.frame_surfaces(pts, frames, dirs, centres)

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from benchmark_scripts import BENCHMARKS
 
 from conftest import BIN, ENV
 from conftest import run as shared_run
@@ -257,7 +258,7 @@ def test_depth_error_benchmark_prints_its_table(trained):
     """The README's `python benchmarks/depth_error.py --load-config RUN/config.yml --every 5 --per-class` on the
     tiny run: one row per 5th training view and a pooled row whose fraction lies between the views' fractions."""
     run_dir, _ = trained
-    script = Path(__file__).parents[2] / "benchmarks" / "depth_error.py"
+    script = BENCHMARKS / "depth_error.py"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--every", "5", "--per-class"])
     rows = [line for line in proc.stdout.splitlines() if re.match(r"\s*frame_\d+ \|", line)]
     assert len(rows) == 2  # views 0 and 5 of the 10 training frames
@@ -279,7 +280,7 @@ def test_logit_scale_benchmark_prints_its_table(trained):
     row per 5th training view and a pooled row; the top-2 gap's median is at most its 90th percentile, and the
     largest |logit| bounds both."""
     run_dir, _ = trained
-    script = Path(__file__).parents[2] / "benchmarks" / "logit_scale.py"
+    script = BENCHMARKS / "logit_scale.py"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--every", "5"])
     rows = [line.split("|") for line in proc.stdout.splitlines() if re.match(r"\s*(frame_\d+|all pixels) \|", line)]
     assert len(rows) == 3  # views 0 and 5 of the 10 training frames, then all pixels
@@ -295,7 +296,7 @@ def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained, scen
     run: the four label/depth rows in order, AP <= AP50 <= AP25, a per-object table, and its first row is
     `cues3d eval --protocol rendered` (same projection, same instance score)."""
     run_dir, _ = trained
-    script = Path(__file__).parents[2] / "benchmarks" / "rendered_protocol.py"
+    script = BENCHMARKS / "rendered_protocol.py"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--per-object"])
     rows = [[c.strip() for c in line.split("|")] for line in proc.stdout.splitlines()
             if re.match(r"\s*(run|GT) \|\s*(rendered|GT) \|", line)]
@@ -319,7 +320,7 @@ def test_phase3_targets_benchmark_counts_every_thing_pixel(trained, scene):
     """The README's `python benchmarks/phase3_targets.py --load-config RUN/config.yml` on the tiny run: one row per
     GT thing, smallest first; its own / other / no-target pixels never exceed its pixels and the recall is a share."""
     run_dir, _ = trained
-    script = Path(__file__).parents[2] / "benchmarks" / "phase3_targets.py"
+    script = BENCHMARKS / "phase3_targets.py"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml"])
     header = next(line for line in proc.stdout.splitlines() if line.strip().startswith("GT thing |"))
     lines = [line.split("|") for line in proc.stdout.split(header, 1)[1].strip().splitlines()]
@@ -341,7 +342,7 @@ def test_instance_scores_benchmark_matches_cues3d_eval(trained, scene, tmp_path)
     import json
 
     run_dir, _ = trained
-    script = Path(__file__).parents[2] / "benchmarks" / "instance_scores.py"
+    script = BENCHMARKS / "instance_scores.py"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt", scene / "gt"])
     rows = {r[2]: [float(x) for x in r[3:6]] for r in
             ([c.strip() for c in line.split("|")] for line in proc.stdout.splitlines()) if len(r) == 6 and r[1] == "sensor-depth"}
@@ -377,7 +378,7 @@ def test_benchmarks_refuse_gt_depth_from_another_camera(trained, scene, tmp_path
     shutil.copytree(scene / "gt", gt)
     (gt / "depth" / "intrinsics.json").write_text(json.dumps({"fl_x": 50, "fl_y": 50, "cx": 32, "cy": 24, "w": 64,
                                                               "h": 48}))
-    path = Path(__file__).parents[2] / "benchmarks" / script
+    path = BENCHMARKS / script
     proc = run([sys.executable, path, "--load-config", run_dir / "config.yml", "--gt", gt, *args], check=False)
     assert proc.returncode != 0
     assert f"{gt / 'depth'}: depth from a separate camera" in proc.stderr
@@ -388,7 +389,7 @@ def test_phase2_variants_benchmark_renders_once_and_scores_every_variant(trained
     one row per variant and depth source, the paper row without the passes, and nothing written into the run."""
     run_dir, _ = trained
     before = sorted(p.name for p in run_dir.iterdir())
-    script = Path(__file__).parents[2] / "benchmarks" / "phase2_variants.py"
+    script = BENCHMARKS / "phase2_variants.py"
     out = tmp_path / "variants.json"
     proc = run([sys.executable, script, "--load-config", run_dir / "config.yml", "--gt-depth", "--phase2-pixel-stride",
                 "2", "--output", out])

@@ -1,7 +1,6 @@
 """benchmarks/phase3_targets.py on hand-made maps: a cup whose masks went to the table in one view, and phase 3
 rendering it as the table."""
 
-
 import numpy as np
 from benchmark_scripts import load_benchmark
 
@@ -28,7 +27,7 @@ def _views():
 
 def test_cup_told_table_in_one_view_and_rendered_as_table():
     mod = _script()
-    counts = mod.count_pairs(_views(), num_gt=7, num_ids=4)
+    counts = mod.count_pairs(_views(), num_ids=4)
     rows = mod.target_rows(*counts, things=[5, 6], names={1: "wall_1", 5: "cup_1", 6: "table_1"})
     cup, table = rows  # smallest first
     assert cup == {"object": "cup_1", "pixels": 8, "own_ids": [3], "target_own": 4, "other_id": 2,
@@ -41,7 +40,7 @@ def test_cup_told_table_in_one_view_and_rendered_as_table():
 
 def test_max_pixels_keeps_the_small_things_only():
     mod = _script()
-    counts = mod.count_pairs(_views(), num_gt=7, num_ids=4)
+    counts = mod.count_pairs(_views(), num_ids=4)
     rows = mod.target_rows(*counts, things=[5, 6], names={}, max_pixels=10)
     assert [r["object"] for r in rows] == ["5"]
 
@@ -50,13 +49,13 @@ def test_thing_without_an_instance_of_its_own_has_recall_zero():
     mod = _script()
     gt = np.array([[5, 5, 6, 6]])
     target = np.array([[2, 2, 2, 2]])  # phase 2 put the cup's only mask into the table's instance
-    counts = mod.count_pairs([(gt, target, target)], num_gt=7, num_ids=3)
+    counts = mod.count_pairs([(gt, target, target)], num_ids=3)
     cup = mod.target_rows(*counts, things=[5, 6], names={6: "table_1"})[0]
     # ID 2 is half cup, half table: argmax ties to the smaller object ID, the cup (5), so the cup "owns" it
     assert cup["own_ids"] == [2] and cup["recall"] == 1.0
     target = np.array([[2, 2, 2, 2, 2, 2]])
     gt = np.array([[5, 5, 6, 6, 6, 6]])
-    counts = mod.count_pairs([(gt, target, target)], num_gt=7, num_ids=3)
+    counts = mod.count_pairs([(gt, target, target)], num_ids=3)
     cup = mod.target_rows(*counts, things=[5, 6], names={6: "table_1"})[0]
     assert cup["own_ids"] == [] and cup["recall"] == 0.0
     assert cup["other_id"] == 2 and cup["other_owner"] == "table_1" and cup["target_other"] == 2
