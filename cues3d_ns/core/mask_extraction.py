@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Dict, List, Sequence, Tuple
 import numpy as np
 
 if TYPE_CHECKING:
+    from cues3d_ns.core.nested_instances import PixelVoxels
     from cues3d_ns.core.view_votes import ViewSurface
 
 
@@ -86,6 +87,9 @@ class MaskSet:
     surfaces: Dict[int, "ViewSurface"] = field(default_factory=dict)
     """Per training image its coarse rendered surface (``core.view_votes``), for the views' vote; kept only
     when that vote is on."""
+    pixel_voxels: Dict[int, "PixelVoxels"] = field(default_factory=dict)
+    """Per training image the pixels that gave a point and their voxels (``core.nested_instances``), for carving
+    nested instances out of phase 3's targets; kept only when that is on."""
 
     def __len__(self) -> int:
         return len(self.points)

@@ -50,6 +50,7 @@ from cues3d_ns.core.mask_extraction import (
     spare_emptied_masks,
     usable_depth,
 )
+from cues3d_ns.core.nested_instances import PixelVoxels, carve_nested_instances
 from cues3d_ns.core.palette import colorize_ids
 from cues3d_ns.core.semantics import VoteRule, mask_classes, stuff_class_ids
 from cues3d_ns.core.view_votes import surface_cell, view_surface
@@ -140,6 +141,10 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     """Phase 2 renders one pixel per N x N cell of each 2D mask (masks under phase2-full-mask-fraction of the image: every pixel); 1 = every mask pixel. Pixels outside the masks are never rendered."""
     phase2_full_mask_fraction: float = 0.01
     """Masks smaller than this fraction of the image keep every pixel under phase2-pixel-stride (a small object's few voxels)."""
+    carve_nested_instances: bool = False
+    """Phase-3 targets: a mask pixel whose 3D point lies in (or next to) a voxel that a strictly smaller instance occupies in carve-min-views of its own views becomes unlabelled, so a segmenter mask that merged a small thing with its support stops training the thing's pixels as the support (beyond the paper; README Results)."""
+    carve_min_views: int = 2
+    """With carve-nested-instances: the distinct training views in which an instance must occupy a voxel for that voxel to carve."""
     vote_rule: VoteRule = "overlap"
     """Semantic voting after training: each view's vote goes to the class overlapping the instance most ('overlap', paper Sec. 3.5) or of highest IoU with it ('iou': a small instance spilling onto the table under it still votes its own class)."""
     deterministic: Literal["auto", "on", "off"] = "auto"
@@ -287,6 +292,9 @@ class Cues3DPipeline(VanillaPipeline):
                 masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel,
                                 rendered=pixels, cluster_cell=self.config.mask_cluster_cell * scale,
                                 cluster_min_share=self.config.mask_cluster_min_share)
+                if self.config.carve_nested_instances:  # the same pixels as the masks' points
+                    gave_point = (small_map > 0) & valid if pixels is None else (small_map > 0) & valid & pixels
+                    masks.pixel_voxels[i] = PixelVoxels.from_points(rendered["points"], gave_point, voxel)
                 if self.config.separating_views > 0 and self.config.views_vote != "off":
                     # Kept coarsely (a few px per cell) and from the pixels that gave points: the vote asks which
                     # mask a point lies on, seen from this view.
@@ -401,6 +409,14 @@ class Cues3DPipeline(VanillaPipeline):
         t2 = time.perf_counter()
         new_maps, cstats = corrected_maps(old_maps, masks, new_ids, max_instances=self.model.config.num_instances - 1,
                                           numbering=self.config.instance_numbering)
+        carved = None
+        if self.config.carve_nested_instances:
+            # after the cap and the numbering: only the instances phase 3 trains carve, by their final IDs
+            new_maps, carved = carve_nested_instances(
+                new_maps, masks.pixel_voxels, self.config.carve_min_views,
+                fill_radius=self.config.phase2_pixel_stride + self.config.mask_erosion)
+            CONSOLE.print(f"Phase 2: carved {carved['carved_pixels']} of {carved['labelled_pixels']} labelled pixels "
+                          f"({carved['carved_views']} views) lying on smaller instances out of phase 3's targets")
         stats = {
             "step": step,
             "masks": len(masks),
@@ -412,6 +428,8 @@ class Cues3DPipeline(VanillaPipeline):
             "extraction_seconds": round(t1 - t0, 2),
             "disambiguation_seconds": round(t2 - t1, 2),
         }
+        if carved is not None:
+            stats["carved"] = carved
         grouping = self.score_grouping(masks, old_maps, new_ids)
         if grouping is not None:
             stats["grouping"] = grouping

@@ -450,6 +450,32 @@ def test_phase2_keeps_view_surfaces_on_which_each_mask_lies(trained):
     assert seen and on_own >= 0.8 * seen, (on_own, seen)
 
 
+def test_phase2_carves_nested_instances_only_to_unlabelled(trained, tmp_path):
+    """--pipeline.carve-nested-instances True on the tiny run's phase 2: the same instances and IDs, M̃ pixels
+    only ever set to 0 (never relabelled), as many as the summary counts, and every view's points kept."""
+    from cues3d_ns.io import layout
+    from cues3d_ns.runs.session import load_pipeline
+
+    run_dir, _ = trained
+    _, pipeline, _ = load_pipeline(run_dir / "config.yml", test_mode="test")
+    maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
+    written = {}
+    for carve in (False, True):
+        pipeline.config.carve_nested_instances = carve
+        out = tmp_path / str(carve)
+        stats = pipeline.run_phase2(output_dir=out, apply=False, mask_maps=maps)
+        written[carve] = ([cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+                           for p in sorted((out / layout.CORRECTED_MAPS_DIR).glob("*.png"))], stats)
+    (plain, plain_stats), (carved, carved_stats) = written[False], written[True]
+    assert "carved" not in plain_stats and plain_stats["instances"] == carved_stats["instances"]
+    assert len(plain) == len(carved) == len(maps)
+    changed = sum(int(np.count_nonzero(a != b)) for a, b in zip(plain, carved))
+    assert all(((a == b) | (b == 0)).all() for a, b in zip(plain, carved))
+    assert changed == carved_stats["carved"]["carved_pixels"]
+    assert carved_stats["carved"]["labelled_pixels"] == sum(int(np.count_nonzero(a)) for a in plain)
+    assert json.loads((tmp_path / "True" / layout.PHASE2_SUMMARY_FILE).read_text())["carved"] == carved_stats["carved"]
+
+
 def test_ns_render_semantic_and_panoptic(trained, tmp_path):
     run_dir, _ = trained
     out = tmp_path / "renders"
