@@ -334,6 +334,20 @@ def test_phase3_targets_benchmark_counts_every_thing_pixel(trained, scene):
         assert 0.0 <= float(cells[4]) <= 1.0
 
 
+def test_phase3_targets_benchmark_names_a_gt_class_missing_from_the_class_list(trained, scene, tmp_path):
+    """A GT semantic map holding a class the GT class list does not have: the file and the class are named."""
+    run_dir, _ = trained
+    gt = tmp_path / "gt"
+    shutil.copytree(Path(scene) / "gt", gt)
+    classes = json.loads((gt / "classes.json").read_text())
+    top = max(int(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).max()) for p in (gt / "semantic").glob("*.png"))
+    (gt / "classes.json").write_text(json.dumps([c for c in classes if int(c["id"]) < top]))
+    proc = run([sys.executable, BENCHMARKS / "phase3_targets.py", "--load-config", run_dir / "config.yml", "--gt", gt],
+               check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert re.search(rf"semantic/\S+\.png: GT class {top} is not in \S*classes\.json", proc.stderr), proc.stderr
+
+
 def test_instance_scores_benchmark_matches_cues3d_eval(trained, scene, tmp_path):
     """The README's `python benchmarks/instance_scores.py --load-config RUN/config.yml --gt SCENE/gt` on the tiny run:
     one row per score, AP <= AP50 <= AP25, and its `views x prob` row is what `cues3d eval --protocol sensor-depth`
