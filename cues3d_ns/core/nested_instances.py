@@ -6,10 +6,14 @@ the support's global ID (its 3D points are mostly the support's), so phase 3's c
 pixels as the support in those views and as the thing in the others; where the merged views are many, the support
 wins and the thing disappears from the final render (README, session 26: six small things lost this way on the
 demo capture). The 3D points tell the two apart: the thing's surface is occupied, in views where it has a mask of
-its own, by a *smaller* instance. So a mask pixel whose 3D point lies in (or next to) a voxel that a strictly smaller
-instance occupies in at least ``min_views`` of its own views is left out of phase 3's targets (label 0, which the
+its own, by a *smaller* instance. So a mask pixel whose 3D point lies in a voxel that a strictly smaller instance
+occupies in at least ``min_views`` of its own views is left out of phase 3's targets (label 0, which the
 cross-entropy ignores): neither the support nor the thing is trained there from that view, and the views where
 the thing has its own mask decide.
+
+The voxels are finer than phase 2's (a small thing is only one or two 5 cm voxels of the model's units) and a pixel
+tests its own voxel only: a 3x3x3 neighbourhood of slack for depth noise carved 40 % of the demo capture's targets,
+most of them on the right instance (README, session 27).
 
 A pixel is never *relabelled* to the smaller instance: a wrong carve then costs only training signal, never a
 wrong target.
@@ -57,14 +61,9 @@ class PixelVoxels:
 
 
 def _pack(coords: np.ndarray) -> np.ndarray:
-    """(N, 3) voxel coordinates → (N,) int64 keys; neighbouring voxels differ by the packed offsets of ``_NEIGHBOURS``."""
+    """(N, 3) voxel coordinates → (N,) int64 keys (21 bits per axis)."""
     c = coords.astype(np.int64) + _OFFSET
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
-
-
-_NEIGHBOURS = np.array([(dx << (2 * _BITS)) + (dy << _BITS) + dz
-                        for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)], dtype=np.int64)
-"""Packed offsets of a voxel's 3x3x3 neighbourhood (itself included)."""
 
 
 def nested_pixels(labels: Sequence[np.ndarray], voxels: Sequence[np.ndarray], min_views: int) -> List[np.ndarray]:
@@ -72,8 +71,7 @@ def nested_pixels(labels: Sequence[np.ndarray], voxels: Sequence[np.ndarray], mi
 
     An instance's size is the number of distinct voxels its pixels occupy over all views. A voxel is *owned* by an
     instance when pixels of that instance fall in it in at least ``min_views`` distinct views. A pixel of instance I
-    is nested when a voxel in the 3x3x3 neighbourhood of its own voxel (one voxel of slack for depth noise between
-    views) is owned by an instance smaller than I.
+    is nested when its voxel is owned by an instance smaller than I.
 
     Args:
         labels: per view, (P_v,) int instance ID of each pixel (0 = no instance: never nested, owns nothing).
@@ -107,14 +105,13 @@ def nested_pixels(labels: Sequence[np.ndarray], voxels: Sequence[np.ndarray], mi
     owned = pk[pviews >= min_views]
     if len(owned) == 0:
         return [np.zeros(n, dtype=bool) for n in counts]
-    # smallest owner of each voxel's neighbourhood: spread each owned voxel's owner size to its 27 neighbours
-    spread_keys = (owned[:, 1][:, None] + _NEIGHBOURS[None, :]).ravel()
-    spread_size = np.repeat(size[owned[:, 0]], len(_NEIGHBOURS))
-    order = np.lexsort((spread_size, spread_keys))
-    spread_keys, spread_size = spread_keys[order], spread_size[order]
-    first = np.concatenate(([True], spread_keys[1:] != spread_keys[:-1]))
-    near_keys, near_min = spread_keys[first], spread_size[first]
-    # each labelled pixel: is the smallest owner near its voxel smaller than its own instance?
+    # smallest owner of each owned voxel
+    owner_keys, owner_size = owned[:, 1], size[owned[:, 0]]
+    order = np.lexsort((owner_size, owner_keys))
+    owner_keys, owner_size = owner_keys[order], owner_size[order]
+    first = np.concatenate(([True], owner_keys[1:] != owner_keys[:-1]))
+    near_keys, near_min = owner_keys[first], owner_size[first]
+    # each labelled pixel: is the smallest owner of its voxel smaller than its own instance?
     at = np.searchsorted(near_keys, key[on])
     at_c = np.minimum(at, len(near_keys) - 1)
     hit = near_keys[at_c] == key[on]

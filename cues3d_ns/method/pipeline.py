@@ -142,7 +142,9 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     phase2_full_mask_fraction: float = 0.01
     """Masks smaller than this fraction of the image keep every pixel under phase2-pixel-stride (a small object's few voxels)."""
     carve_nested_instances: bool = False
-    """Phase-3 targets: a mask pixel whose 3D point lies in (or next to) a voxel that a strictly smaller instance occupies in carve-min-views of its own views becomes unlabelled, so a segmenter mask that merged a small thing with its support stops training the thing's pixels as the support (beyond the paper; README Results)."""
+    """Phase-3 targets: a mask pixel whose 3D point lies in a voxel (carve-voxel-size) that a strictly smaller instance occupies in carve-min-views of its own views becomes unlabelled, so a segmenter mask that merged a small thing with its support stops training the thing's pixels as the support (beyond the paper; off: it cost PQ^scene on the demo capture, README Results)."""
+    carve_voxel_size: float = 0.0125
+    """With carve-nested-instances: the voxel edge of that test, in threshold-units (a small thing is one or two voxels of voxel-size)."""
     carve_min_views: int = 2
     """With carve-nested-instances: the distinct training views in which an instance must occupy a voxel for that voxel to carve."""
     vote_rule: VoteRule = "overlap"
@@ -294,7 +296,8 @@ class Cues3DPipeline(VanillaPipeline):
                                 cluster_min_share=self.config.mask_cluster_min_share)
                 if self.config.carve_nested_instances:  # the same pixels as the masks' points
                     gave_point = (small_map > 0) & valid if pixels is None else (small_map > 0) & valid & pixels
-                    masks.pixel_voxels[i] = PixelVoxels.from_points(rendered["points"], gave_point, voxel)
+                    masks.pixel_voxels[i] = PixelVoxels.from_points(rendered["points"], gave_point,
+                                                                    self.config.carve_voxel_size * scale)
                 if self.config.separating_views > 0 and self.config.views_vote != "off":
                     # Kept coarsely (a few px per cell) and from the pixels that gave points: the vote asks which
                     # mask a point lies on, seen from this view.

@@ -21,15 +21,13 @@ def _shelf_and_book():
     return labels, voxels
 
 
-def test_a_merged_mask_loses_the_pixels_on_the_smaller_instance_and_its_one_voxel_rim():
+def test_a_merged_mask_loses_the_pixels_on_the_smaller_instance_only():
     labels, voxels = _shelf_and_book()
     verdict = nested_pixels(labels, voxels, min_views=2)
-    # view 0: the merged mask's pixels at the book (x = 5) and one voxel either side (depth slack) only
-    assert np.flatnonzero(verdict[0]).tolist() == [4, 5, 6]
-    for v in (1, 2):
-        # the book's own pixel is never carved (nothing smaller owns its voxel); the shelf's rim next to it is
-        assert not verdict[v][9]
-        assert np.flatnonzero(verdict[v]).tolist() == [4, 5]  # shelf pixels at x = 4 and x = 6 (indices 4, 5)
+    # view 0: the merged mask's pixel at the book (x = 5) only; the shelf beside it (x = 4, 6) stays
+    assert np.flatnonzero(verdict[0]).tolist() == [5]
+    for v in (1, 2):  # the book's own pixel is never carved (nothing smaller owns its voxel), nor the shelf's
+        assert not verdict[v].any()
 
 
 def test_an_instance_seen_in_too_few_views_owns_nothing():
