@@ -11,9 +11,10 @@ occupies in at least ``min_views`` of its own views is left out of phase 3's tar
 cross-entropy ignores): neither the support nor the thing is trained there from that view, and the views where
 the thing has its own mask decide.
 
-The voxels are finer than phase 2's (a small thing is only one or two 5 cm voxels of the model's units) and a pixel
-tests its own voxel only: a 3x3x3 neighbourhood of slack for depth noise carved 40 % of the demo capture's targets,
-most of them on the right instance (README, session 27).
+The voxels are finer than phase 2's (a small thing spans one or two voxels of 0.05 model units, 10 cm on the demo
+capture) and a pixel tests its own voxel only: a 3x3x3 neighbourhood of slack for depth noise carved a third of the demo capture's
+targets, most of them on the right instance (README, session 27). Off by default: over three resumed pairs the rendered
+AP25 rose on one capture and fell on two (same README section).
 
 A pixel is never *relabelled* to the smaller instance: a wrong carve then costs only training signal, never a
 wrong target.

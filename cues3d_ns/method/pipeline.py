@@ -142,7 +142,7 @@ class Cues3DPipelineConfig(VanillaPipelineConfig):
     phase2_full_mask_fraction: float = 0.01
     """Masks smaller than this fraction of the image keep every pixel under phase2-pixel-stride (a small object's few voxels)."""
     carve_nested_instances: bool = False
-    """Phase-3 targets: a mask pixel whose 3D point lies in a voxel (carve-voxel-size) that a strictly smaller instance occupies in carve-min-views of its own views becomes unlabelled, so a segmenter mask that merged a small thing with its support stops training the thing's pixels as the support (beyond the paper; off: it cost PQ^scene on the demo capture, README Results)."""
+    """Phase-3 targets: a mask pixel whose 3D point lies in a voxel (carve-voxel-size) that a strictly smaller instance occupies in carve-min-views of its own views becomes unlabelled, so a segmenter mask that merged a small thing with its support stops training the thing's pixels as the support (beyond the paper; off: over three resumed pairs the rendered AP25 rose on one capture and fell on two, README Results 'Carving nested instances out of phase 3's targets')."""
     carve_voxel_size: float = 0.0125
     """With carve-nested-instances: the voxel edge of that test, in threshold-units (a small thing is one or two voxels of voxel-size)."""
     carve_min_views: int = 2
