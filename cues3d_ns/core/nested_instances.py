@@ -27,6 +27,8 @@ from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 
+from cues3d_ns.core.mask_extraction import resize_labels
+
 _BITS = 21
 """Bits per axis of a packed voxel key (three axes in one int64)."""
 _OFFSET = 1 << (_BITS - 1)
@@ -111,23 +113,13 @@ def nested_pixels(labels: Sequence[np.ndarray], voxels: Sequence[np.ndarray], mi
     order = np.lexsort((owner_size, owner_keys))
     owner_keys, owner_size = owner_keys[order], owner_size[order]
     first = np.concatenate(([True], owner_keys[1:] != owner_keys[:-1]))
-    near_keys, near_min = owner_keys[first], owner_size[first]
+    voxel_keys, smallest_owner = owner_keys[first], owner_size[first]
     # each labelled pixel: is the smallest owner of its voxel smaller than its own instance?
-    at = np.searchsorted(near_keys, key[on])
-    at_c = np.minimum(at, len(near_keys) - 1)
-    hit = near_keys[at_c] == key[on]
-    nested_on = hit & (near_min[at_c] < size[inst_inv])
+    at = np.minimum(np.searchsorted(voxel_keys, key[on]), len(voxel_keys) - 1)
+    nested_on = (voxel_keys[at] == key[on]) & (smallest_owner[at] < size[inst_inv])
     nested = np.zeros(len(lab), dtype=bool)
     nested[on] = nested_on
     return np.split(nested, np.cumsum(counts)[:-1])
-
-
-def _resize_nearest(a: np.ndarray, height: int, width: int) -> np.ndarray:
-    import cv2
-
-    if a.shape == (height, width):
-        return a
-    return cv2.resize(a.astype(np.uint16), (width, height), interpolation=cv2.INTER_NEAREST)
 
 
 def carve_nested_instances(maps: Sequence[np.ndarray], pixel_voxels: Dict[int, PixelVoxels], min_views: int,
@@ -153,7 +145,7 @@ def carve_nested_instances(maps: Sequence[np.ndarray], pixel_voxels: Dict[int, P
     from scipy.ndimage import distance_transform_edt
 
     views = sorted(i for i in pixel_voxels if 0 <= i < len(maps))
-    small = {i: _resize_nearest(maps[i], *pixel_voxels[i].shape).astype(np.int64) for i in views}
+    small = {i: resize_labels(maps[i], *pixel_voxels[i].shape).astype(np.int64) for i in views}
     labels = [small[i].ravel()[pixel_voxels[i].pixels] for i in views]
     verdicts = nested_pixels(labels, [pixel_voxels[i].voxels for i in views], min_views)
     out = [np.array(m, copy=True) for m in maps]
@@ -172,8 +164,8 @@ def carve_nested_instances(maps: Sequence[np.ndarray], pixel_voxels: Dict[int, P
         carve = np.where(decided, carve, near_carve)
         full = out[i]
         height, width = full.shape
-        carve_full = _resize_nearest(carve.astype(np.uint8), height, width).astype(bool)
-        carve_full &= (_resize_nearest(lab, height, width).astype(np.int64) == full) & (full > 0)
+        carve_full = resize_labels(carve.astype(np.uint8), height, width).astype(bool)
+        carve_full &= (resize_labels(lab, height, width) == full) & (full > 0)
         carved_pixels += int(carve_full.sum())
         carved_views += 1
         full[carve_full] = 0
