@@ -115,15 +115,14 @@ def main() -> None:
         nonlocal semantic
         for fr in render_frames(pipeline, "train", 0.0, description="Rendering the training views"):
             h, w = fr.instance.shape
-            maps = {}
+            maps, paths = {}, {}
             for key, folder, what in (("gt", gt / layout.GT_INSTANCE_DIR, "GT instance map"),
                                       ("sem", gt / layout.GT_SEMANTIC_DIR, "GT semantic map"),
                                       ("target", maps_dir, "corrected map")):
-                path = folder / f"{fr.stem}.png"
+                paths[key] = path = folder / f"{fr.stem}.png"
                 maps[key] = label_io.fit_to_camera(label_io.read_label_map(path, what), h, w, path).astype(np.int64)
             if maps["sem"].max(initial=0) >= semantic.shape[1]:  # a named error, not an IndexError in add_pairs
-                sys.exit(f"{gt / layout.GT_SEMANTIC_DIR / (fr.stem + '.png')}: GT class {int(maps['sem'].max())} "
-                         f"is not in {gt / layout.GT_CLASSES_FILE}")
+                sys.exit(f"{paths['sem']}: GT class {int(maps['sem'].max())} is not in {gt / layout.GT_CLASSES_FILE}")
             semantic = add_pairs(semantic, maps["gt"], maps["sem"])
             yield maps["gt"], maps["target"], fr.instance
 

@@ -98,13 +98,11 @@ def nested_pixels(labels: Sequence[np.ndarray], voxels: Sequence[np.ndarray], mi
     key = np.concatenate([_pack(np.asarray(v).reshape(-1, 3)) for v in voxels])
     view = np.repeat(np.arange(len(labels), dtype=np.int64), counts)
     on = lab > 0
-    # instance size: distinct voxels per instance
     inst, inst_inv = np.unique(lab[on], return_inverse=True)
-    pairs = np.unique(np.stack([inst_inv, key[on]], axis=1), axis=0)
-    size = np.bincount(pairs[:, 0], minlength=len(inst)).astype(np.float64)
-    # ownership: distinct views per (instance, voxel)
+    # distinct (instance, voxel) pairs and the distinct views of each: ownership, and each instance's size
     triples = np.unique(np.stack([inst_inv, key[on], view[on]], axis=1), axis=0)
     pk, pviews = np.unique(triples[:, :2], axis=0, return_counts=True)
+    size = np.bincount(pk[:, 0], minlength=len(inst)).astype(np.float64)
     owned = pk[pviews >= min_views]
     if len(owned) == 0:
         return [np.zeros(n, dtype=bool) for n in counts]

@@ -294,8 +294,8 @@ class Cues3DPipeline(VanillaPipeline):
                 masks.add_frame(i, small_map, rendered["instance_id"], rendered["points"], valid=valid, voxel_size=voxel,
                                 rendered=pixels, cluster_cell=self.config.mask_cluster_cell * scale,
                                 cluster_min_share=self.config.mask_cluster_min_share)
-                if self.config.carve_nested_instances:  # the same pixels as the masks' points
-                    gave_point = (small_map > 0) & valid if pixels is None else (small_map > 0) & valid & pixels
+                if self.config.carve_nested_instances:  # the same pixels as the masks' points (valid lies in masks)
+                    gave_point = valid if pixels is None else valid & pixels
                     masks.pixel_voxels[i] = PixelVoxels.from_points(rendered["points"], gave_point,
                                                                     self.config.carve_voxel_size * scale)
                 if self.config.separating_views > 0 and self.config.views_vote != "off":
