@@ -467,12 +467,19 @@ def test_phase2_keeps_view_surfaces_on_which_each_mask_lies(trained):
 def test_phase2_carves_nested_instances_only_to_unlabelled(trained, tmp_path):
     """--pipeline.carve-nested-instances True on the tiny run's phase 2: the same instances and IDs, M̃ pixels
     only ever set to 0 (never relabelled), as many as the summary counts, and every view's points kept."""
+    from cues3d_ns.core.mask_extraction import resize_labels
     from cues3d_ns.io import layout
     from cues3d_ns.runs.session import load_pipeline
 
     run_dir, _ = trained
     _, pipeline, _ = load_pipeline(run_dir / "config.yml", test_mode="test")
     maps, _ = pipeline.datamanager.read_instance_maps(max_ids=pipeline.model.config.num_instances - 1)
+    pipeline.config.carve_nested_instances = True
+    masks, _ = pipeline.extract_masks(maps)  # the carve's input: every view's point pixels and their voxels
+    assert sorted(masks.pixel_voxels) == list(range(len(maps)))
+    assert sum(len(pv.pixels) for pv in masks.pixel_voxels.values()) > 0
+    for i, pv in masks.pixel_voxels.items():  # points come from mask pixels only
+        assert (resize_labels(maps[i], *pv.shape).ravel()[pv.pixels] > 0).all() and len(pv.voxels) == len(pv.pixels)
     written = {}
     for carve in (False, True):
         pipeline.config.carve_nested_instances = carve
