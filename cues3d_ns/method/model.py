@@ -15,7 +15,7 @@ import contextlib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Type
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, Type
 from unittest import mock
 
 import torch
@@ -26,6 +26,7 @@ from nerfstudio.cameras.rays import RayBundle, RaySamples
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
+from nerfstudio.model_components.renderers import DepthRenderer
 from nerfstudio.models.nerfacto import NerfactoModel, NerfactoModelConfig
 
 from cues3d_ns.core.losses import hungarian_instance_loss, instance_cross_entropy, logit_decay
@@ -59,6 +60,32 @@ def nerfacto_fast_ops():
             mock.patch("nerfstudio.field_components.mlp.HashEncoding", FastHashEncoding), \
             mock.patch("nerfstudio.fields.density_fields.HashEncoding", FastHashEncoding):
         yield
+
+
+class ConditionalMedianDepthRenderer(DepthRenderer):
+    """Depth where a ray's accumulated weight reaches half of *its own* accumulation: the median of where the ray
+    ends, given that it ends within its samples.
+
+    Nerfacto's median is where the accumulated weight reaches 0.5, and a ray that never gets there (a floor seen at
+    a grazing angle, a textureless ceiling) is given its last sample's distance - up to the far plane - although the
+    density it does have sits on the surface: with the ``last_sample`` background the rest of its colour comes from
+    that last sample, not from weight. Here that ray's depth is where its own density is. A ray that reaches 0.5
+    ends no later than with Nerfacto's median; a ray with no weight at all still gets the last sample. No
+    parameters, so checkpoints of either readout load with the other.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(method="median")
+
+    def forward(self, weights, ray_samples, ray_indices=None, num_rays=None):
+        if ray_indices is not None:  # packed samples (not Nerfacto's path): nerfstudio's median
+            return super().forward(weights, ray_samples, ray_indices, num_rays)
+        steps = (ray_samples.frustums.starts + ray_samples.frustums.ends) / 2
+        cumulative = torch.cumsum(weights[..., 0], dim=-1)  # [..., num_samples]
+        half = 0.5 * cumulative[..., -1:].clamp_min(1e-10)  # [..., 1]
+        index = torch.searchsorted(cumulative.contiguous(), half.contiguous(), side="left")
+        index = index.clamp(0, steps.shape[-2] - 1)
+        return torch.gather(steps[..., 0], dim=-1, index=index)  # [..., 1]
 
 
 class _LazyLPIPS:
@@ -124,6 +151,8 @@ class Cues3DModelConfig(NerfactoModelConfig):
     """Weight of mean(z^2) over the rendered instance logits of every instance batch (both phases): bounds their scale; 0 = the paper's loss."""
     cross_entropy_balance: float = 0.0
     """Phase 3: weight each ray by (its ID's rays in the batch)^-b; 1 = every instance of the batch counts equally, 0 = plain mean (paper)."""
+    depth_method: Literal["median", "conditional-median"] = "median"
+    """Depth output: 'median' (Nerfacto's: where the accumulated weight reaches 0.5, else the last sample) or 'conditional-median' (where it reaches half the ray's own accumulation)."""
     output_instance_logits: bool = False
     """Also return the raw U-channel logits when rendering whole images (memory-heavy; training always uses them)."""
     clip_model: str = "ViT-B-16"
@@ -146,6 +175,10 @@ class Cues3DModel(NerfactoModel):
                 nerfacto_fast_ops():
             super().populate_modules()
         self.lpips = _LazyLPIPS()
+        # Every depth the method uses (phase 2's points, the export, the rendered 3D protocol, the viewer) is this
+        # output, so the readout is chosen once here.
+        if self.config.depth_method == "conditional-median":
+            self.renderer_depth = ConditionalMedianDepthRenderer()
 
         scene_contraction = None if self.config.disable_scene_contraction else InfNormContraction(order=float("inf"))
         self.instance_field = InstanceField(
