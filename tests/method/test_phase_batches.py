@@ -308,3 +308,33 @@ def test_add_frame_counts_only_rendered_pixels_but_keeps_the_area():
     assert full.group_ids == [4, 8] and part.group_ids == [4, 5]
     assert full.area == part.area == [12, 12]
     assert [len(p) for p in part.points] == [12, 4]
+
+
+def test_conditional_median_depth_is_the_model_depth_and_never_behind_nerfactos(pipeline):
+    """--pipeline.model.depth-method conditional-median: same parameters (checkpoints load either way), and the
+    depth every consumer reads (render_depth_and_instances, phase 2's points) is never behind Nerfacto's median."""
+    import dataclasses
+
+    from cues3d_ns.method.model import ConditionalMedianDepthRenderer
+
+    model = pipeline.model
+    config = dataclasses.replace(model.config, depth_method="conditional-median")
+    other = config.setup(scene_box=model.scene_box, num_train_data=model.num_train_data, metadata=model.kwargs.get("metadata", {}))
+    assert isinstance(other.renderer_depth, ConditionalMedianDepthRenderer)
+    assert not isinstance(model.renderer_depth, ConditionalMedianDepthRenderer)  # Nerfacto's median by default
+    other.load_state_dict(model.state_dict())  # strict: no parameter or buffer added
+    was_training = model.training
+    model.eval()
+    other.eval()
+    camera = model.refined_train_camera(pipeline.datamanager.train_dataset.cameras, 2)
+    from unittest import mock
+
+    readout = ConditionalMedianDepthRenderer.forward
+    with torch.no_grad(), mock.patch.object(ConditionalMedianDepthRenderer, "forward", autospec=True,
+                                            side_effect=readout) as spy:
+        ours = other.render_depth_and_instances(camera)
+        assert spy.called  # the whole-image render (phase 2, export, eval) reads depth through it
+        theirs = model.render_depth_and_instances(camera)
+    assert torch.equal(ours["accumulation"], theirs["accumulation"])
+    assert bool((ours["depth"] <= theirs["depth"] + 1e-6).all())
+    model.train(was_training)
