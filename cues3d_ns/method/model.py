@@ -70,19 +70,25 @@ class ConditionalMedianDepthRenderer(DepthRenderer):
     a grazing angle, a textureless ceiling) is given its last sample's distance - up to the far plane - although the
     density it does have sits on the surface: with the ``last_sample`` background the rest of its colour comes from
     that last sample, not from weight. Here that ray's depth is where its own density is. A ray that reaches 0.5
-    ends no later than with Nerfacto's median; a ray with no weight at all still gets the last sample. No
+    ends no later than with Nerfacto's median; a ray with no weight at all still gets the last sample. With
+    ``keep_median`` a ray that reaches 0.5 keeps Nerfacto's median exactly, and only the others change. No
     parameters, so checkpoints of either readout load with the other.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, keep_median: bool = False) -> None:
         super().__init__(method="median")
+        self.keep_median = keep_median
 
     def forward(self, weights, ray_samples, ray_indices=None, num_rays=None):
         if ray_indices is not None:  # packed samples (not Nerfacto's path): nerfstudio's median
             return super().forward(weights, ray_samples, ray_indices, num_rays)
         steps = (ray_samples.frustums.starts + ray_samples.frustums.ends) / 2
         cumulative = torch.cumsum(weights[..., 0], dim=-1)  # [..., num_samples]
-        half = 0.5 * cumulative[..., -1:].clamp_min(1e-10)  # [..., 1]
+        total = cumulative[..., -1:]
+        # the split: half the ray's own accumulation; with keep_median, 0.5 (Nerfacto's) wherever it is reached
+        half = 0.5 * total.clamp_min(1e-10)
+        if self.keep_median:
+            half = torch.where(total >= 0.5, torch.full_like(half, 0.5), half)
         index = torch.searchsorted(cumulative.contiguous(), half.contiguous(), side="left")
         index = index.clamp(0, steps.shape[-2] - 1)
         return torch.gather(steps[..., 0], dim=-1, index=index)  # [..., 1]
@@ -151,8 +157,12 @@ class Cues3DModelConfig(NerfactoModelConfig):
     """Weight of mean(z^2) over the rendered instance logits of every instance batch (both phases): bounds their scale; 0 = the paper's loss."""
     cross_entropy_balance: float = 0.0
     """Phase 3: weight each ray by (its ID's rays in the batch)^-b; 1 = every instance of the batch counts equally, 0 = plain mean (paper)."""
-    depth_method: Literal["median", "conditional-median"] = "median"
-    """Depth output: 'median' (Nerfacto's: where the accumulated weight reaches 0.5, else the last sample) or 'conditional-median' (where it reaches half the ray's own accumulation)."""
+    # Beyond Nerfacto (README "Three geometry changes, and a depth readout", session 28): at the default
+    # --pipeline.min-accumulation 0.5 every instance consumer drops the pixels this changes, so the instances are
+    # Nerfacto's; the depth maps, point clouds and viewer lose the far-plane depths (demo run: pixels within 10 cm
+    # of GT 59 -> 64 %, 90th percentile error 32.6 -> 1.0 m). 'conditional-median' everywhere lowered the rendered AP25.
+    depth_method: Literal["median", "median-else-conditional", "conditional-median"] = "median-else-conditional"
+    """Depth output: 'median' (Nerfacto's: where the accumulated weight reaches 0.5, else the last sample), 'conditional-median' (where it reaches half the ray's own accumulation) or 'median-else-conditional' (the first where the ray reaches 0.5, the second elsewhere)."""
     output_instance_logits: bool = False
     """Also return the raw U-channel logits when rendering whole images (memory-heavy; training always uses them)."""
     clip_model: str = "ViT-B-16"
@@ -177,8 +187,8 @@ class Cues3DModel(NerfactoModel):
         self.lpips = _LazyLPIPS()
         # Every depth the method uses (phase 2's points, the export, the rendered 3D protocol, the viewer) is this
         # output, so the readout is chosen once here.
-        if self.config.depth_method == "conditional-median":
-            self.renderer_depth = ConditionalMedianDepthRenderer()
+        if self.config.depth_method != "median":
+            self.renderer_depth = ConditionalMedianDepthRenderer(keep_median=self.config.depth_method == "median-else-conditional")
 
         scene_contraction = None if self.config.disable_scene_contraction else InfNormContraction(order=float("inf"))
         self.instance_field = InstanceField(

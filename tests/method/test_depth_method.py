@@ -1,4 +1,5 @@
-"""The conditional-median depth readout (``--pipeline.model.depth-method conditional-median``) on hand-made rays."""
+"""The depth readouts of ``--pipeline.model.depth-method`` on hand-made rays: Nerfacto's ``median``,
+``conditional-median`` and ``median-else-conditional`` (the default)."""
 
 import torch
 
@@ -30,6 +31,8 @@ def test_a_ray_that_never_reaches_half_opacity_gets_its_own_density_depth():
     # Nerfacto: ray 0 goes to the last sample (9.5); ours: where its density is (2.5).
     assert nerfacto.tolist() == [9.5, 4.5, 9.5]
     assert ours.tolist() == [2.5, 4.5, 9.5]
+    # the default: Nerfacto's where the ray reaches 0.5 (ray 1), the ray's own median where it does not (ray 0)
+    assert ConditionalMedianDepthRenderer(keep_median=True)(weights, samples)[:, 0].tolist() == [2.5, 4.5, 9.5]
 
 
 def test_the_median_of_the_ray_own_weights():
@@ -43,3 +46,23 @@ def test_the_median_of_the_ray_own_weights():
     # An opaque ray (accumulation 1): the two readouts agree.
     opaque = torch.tensor([[[0.2], [0.5], [0.2], [0.1]]])
     assert DepthRenderer(method="median")(opaque, samples).item() == ConditionalMedianDepthRenderer()(opaque, samples).item() == 1.5
+
+
+def test_keep_median_changes_only_the_rays_under_half_opacity():
+    # accumulation 0.6: Nerfacto's median (3.5) stays with keep_median; the plain conditional median moves it to 1.5
+    samples = _samples([[0.0, 1.0, 2.0, 3.0]] * 2)
+    weights = torch.tensor([[[0.2], [0.15], [0.1], [0.15]], [[0.05], [0.3], [0.05], [0.0]]])  # 0.6 and 0.4
+    assert DepthRenderer(method="median")(weights, samples)[:, 0].tolist() == [3.5, 3.5]
+    assert ConditionalMedianDepthRenderer()(weights, samples)[:, 0].tolist() == [1.5, 1.5]
+    assert ConditionalMedianDepthRenderer(keep_median=True)(weights, samples)[:, 0].tolist() == [3.5, 1.5]
+    # random rays: identical to Nerfacto's wherever the accumulation reaches 0.5, never behind it elsewhere
+    torch.manual_seed(0)
+    samples = _samples(torch.arange(32.0).expand(500, 32))
+    weights = torch.rand(500, 32, 1) ** 4
+    weights = weights / weights.sum(dim=1, keepdim=True) * torch.rand(500, 1, 1)  # accumulations uniform in [0, 1]
+    reached = weights.sum(dim=(1, 2)) >= 0.5
+    assert 100 < int(reached.sum()) < 400
+    nerfacto = DepthRenderer(method="median")(weights, samples)[:, 0]
+    kept = ConditionalMedianDepthRenderer(keep_median=True)(weights, samples)[:, 0]
+    assert torch.equal(kept[reached], nerfacto[reached])
+    assert bool((kept[~reached] < nerfacto[~reached]).all())  # Nerfacto's is the last sample there

@@ -310,31 +310,40 @@ def test_add_frame_counts_only_rendered_pixels_but_keeps_the_area():
     assert [len(p) for p in part.points] == [12, 4]
 
 
-def test_conditional_median_depth_is_the_model_depth_and_never_behind_nerfactos(pipeline):
-    """--pipeline.model.depth-method conditional-median: same parameters (checkpoints load either way), and the
-    depth every consumer reads (render_depth_and_instances, phase 2's points) is never behind Nerfacto's median."""
+def test_depth_methods_share_parameters_and_the_default_is_nerfactos_median_where_the_ray_is_opaque(pipeline):
+    """--pipeline.model.depth-method: same parameters (checkpoints load either way); the default,
+    median-else-conditional, is Nerfacto's median wherever the accumulation reaches 0.5 - every pixel phase 2 and
+    the rendered protocol use at min-accumulation 0.5 - and never behind it elsewhere; conditional-median never behind."""
     import dataclasses
+    from unittest import mock
 
     from cues3d_ns.method.model import ConditionalMedianDepthRenderer
 
     model = pipeline.model
-    config = dataclasses.replace(model.config, depth_method="conditional-median")
-    other = config.setup(scene_box=model.scene_box, num_train_data=model.num_train_data, metadata=model.kwargs.get("metadata", {}))
-    assert isinstance(other.renderer_depth, ConditionalMedianDepthRenderer)
-    assert not isinstance(model.renderer_depth, ConditionalMedianDepthRenderer)  # Nerfacto's median by default
-    other.load_state_dict(model.state_dict())  # strict: no parameter or buffer added
+    assert model.config.depth_method == "median-else-conditional"
+    assert isinstance(model.renderer_depth, ConditionalMedianDepthRenderer) and model.renderer_depth.keep_median
+    others = {}
+    for method in ("median", "conditional-median"):
+        config = dataclasses.replace(model.config, depth_method=method)
+        others[method] = config.setup(scene_box=model.scene_box, num_train_data=model.num_train_data,
+                                      metadata=model.kwargs.get("metadata", {}))
+        others[method].load_state_dict(model.state_dict())  # strict: no parameter or buffer added
+        others[method].eval()
+    assert type(others["median"].renderer_depth).__name__ == "DepthRenderer"
     was_training = model.training
     model.eval()
-    other.eval()
     camera = model.refined_train_camera(pipeline.datamanager.train_dataset.cameras, 2)
-    from unittest import mock
-
     readout = ConditionalMedianDepthRenderer.forward
     with torch.no_grad(), mock.patch.object(ConditionalMedianDepthRenderer, "forward", autospec=True,
                                             side_effect=readout) as spy:
-        ours = other.render_depth_and_instances(camera)
+        ours = model.render_depth_and_instances(camera)
         assert spy.called  # the whole-image render (phase 2, export, eval) reads depth through it
-        theirs = model.render_depth_and_instances(camera)
-    assert torch.equal(ours["accumulation"], theirs["accumulation"])
-    assert bool((ours["depth"] <= theirs["depth"] + 1e-6).all())
+        nerfacto = others["median"].render_depth_and_instances(camera)
+        conditional = others["conditional-median"].render_depth_and_instances(camera)
+    acc = nerfacto["accumulation"]
+    assert torch.equal(ours["accumulation"], acc)
+    opaque = acc >= 0.5
+    assert torch.equal(ours["depth"][opaque], nerfacto["depth"][opaque])
+    assert bool((ours["depth"] <= nerfacto["depth"] + 1e-6).all())
+    assert bool((conditional["depth"] <= nerfacto["depth"] + 1e-6).all())
     model.train(was_training)
