@@ -159,8 +159,9 @@ class Cues3DModelConfig(NerfactoModelConfig):
     """Phase 3: weight each ray by (its ID's rays in the batch)^-b; 1 = every instance of the batch counts equally, 0 = plain mean (paper)."""
     # Beyond Nerfacto (README "Three geometry changes, and a depth readout", session 28): at the default
     # --pipeline.min-accumulation 0.5 every instance consumer drops the pixels this changes, so the instances are
-    # Nerfacto's; the depth maps, point clouds and viewer lose the far-plane depths (demo run: pixels within 10 cm
-    # of GT 59 -> 64 %, 90th percentile error 32.6 -> 1.0 m). 'conditional-median' everywhere lowered the rendered AP25.
+    # Nerfacto's (the fused point cloud too); rendered depth maps, ns-render and the viewer lose the far-plane depths
+    # (demo run: pixels within 10 cm of GT 59 -> 64 %, 90th percentile error 32.6 -> 1.0 m). 'conditional-median'
+    # everywhere lowered the rendered AP25 (mean -2.6 over three resumed pairs).
     depth_method: Literal["median", "median-else-conditional", "conditional-median"] = "median-else-conditional"
     """Depth output: 'median' (Nerfacto's: where the accumulated weight reaches 0.5, else the last sample), 'conditional-median' (where it reaches half the ray's own accumulation) or 'median-else-conditional' (the first where the ray reaches 0.5, the second elsewhere)."""
     output_instance_logits: bool = False
