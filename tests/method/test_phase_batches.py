@@ -333,17 +333,38 @@ def test_depth_methods_share_parameters_and_the_default_is_nerfactos_median_wher
     was_training = model.training
     model.eval()
     camera = model.refined_train_camera(pipeline.datamanager.train_dataset.cameras, 2)
+    # After a few steps every ray of this scene is opaque, which would leave the check of the other pixels empty.
+    # So the radiance field's density is thinned 100x on the left of the plane through the camera's centre, its
+    # optical axis and its up vector: the left half of the image (rays stay on their side of a plane through their
+    # origin) never reaches 0.5, the right half still does. The same in all three models.
+    c2w = camera.camera_to_worlds[0]
+    def thinned(get_density):
+        def get(ray_samples):
+            density, embedding = get_density(ray_samples)
+            left = ((ray_samples.frustums.get_positions() - c2w[:, 3]) @ c2w[:, 0]) < 0
+            return torch.where(left[..., None], density * 0.01, density), embedding
+        return get
+    fields = [model.field] + [m.field for m in others.values()]
+    for f in fields:
+        f.get_density = thinned(f.get_density)
     readout = ConditionalMedianDepthRenderer.forward
-    with torch.no_grad(), mock.patch.object(ConditionalMedianDepthRenderer, "forward", autospec=True,
-                                            side_effect=readout) as spy:
-        ours = model.render_depth_and_instances(camera)
-        assert spy.called  # the whole-image render (phase 2, export, eval) reads depth through it
-        nerfacto = others["median"].render_depth_and_instances(camera)
-        conditional = others["conditional-median"].render_depth_and_instances(camera)
+    try:
+        with torch.no_grad(), mock.patch.object(ConditionalMedianDepthRenderer, "forward", autospec=True,
+                                                side_effect=readout) as spy:
+            ours = model.render_depth_and_instances(camera)
+            assert spy.called  # the whole-image render (phase 2, export, eval) reads depth through it
+            nerfacto = others["median"].render_depth_and_instances(camera)
+            conditional = others["conditional-median"].render_depth_and_instances(camera)
+    finally:
+        for f in fields:
+            del f.get_density  # back to the class's method (the fixture is shared)
+        model.train(was_training)
     acc = nerfacto["accumulation"]
     assert torch.equal(ours["accumulation"], acc)
     opaque = acc >= 0.5
+    # both kinds of pixel are in this render, so neither half of the check is empty
+    assert bool(opaque.any()) and bool((~opaque).any())
     assert torch.equal(ours["depth"][opaque], nerfacto["depth"][opaque])
+    assert not torch.equal(ours["depth"][~opaque], nerfacto["depth"][~opaque])  # the readout does change those
     assert bool((ours["depth"] <= nerfacto["depth"] + 1e-6).all())
     assert bool((conditional["depth"] <= nerfacto["depth"] + 1e-6).all())
-    model.train(was_training)
