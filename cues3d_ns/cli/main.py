@@ -54,7 +54,7 @@ class Synth:
     height: int = 120
     """Image height in pixels."""
     seed: int = 0
-    """Random seed (scene layout noise, segmenter noise)."""
+    """Random seed of the simulated segmenter and semantic noise and of the GT point samples; the room, its textures and the cameras are the same for every seed (so the images are too)."""
     layout: Literal["tabletop", "basic"] = "tabletop"
     """tabletop: the furniture room plus 16 small things (cups, books, toys, bottles) on it; basic: the furniture room alone (24 objects, the README's older figures)."""
 
