@@ -23,6 +23,7 @@ from torch import Tensor
 
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle, RaySamples
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.field_components.field_heads import FieldHeadNames
 from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.model_components.losses import scale_gradients_by_distance_squared
@@ -164,6 +165,13 @@ class Cues3DModelConfig(NerfactoModelConfig):
     # everywhere lowered the rendered AP25 (mean -2.6 over three resumed pairs).
     depth_method: Literal["median", "median-else-conditional", "conditional-median"] = "median-else-conditional"
     """Depth output: 'median' (Nerfacto's: where the accumulated weight reaches 0.5, else the last sample), 'conditional-median' (where it reaches half the ray's own accumulation) or 'median-else-conditional' (the first where the ray reaches 0.5, the second elsewhere)."""
+    # Beyond Nerfacto (README "A random-background warm-up", session 29): at cues3d-tiny's budget two training seeds
+    # in three let the radiance field settle early on a "skybox" - transparent rays that take their colour from the
+    # last sample, walls rendered metres behind - and random background throughout, which forbids it, costs ~2.9 dB
+    # and the labels (session 25). Only at the start, it steers the field onto the surfaces; the rest of the run fits
+    # with background_color as usual.
+    random_background_steps: int = 0
+    """Train with Nerfacto's random background (every ray must end on a surface) for the first this-many steps, then with background-color; 0 = off (Nerfacto)."""
     output_instance_logits: bool = False
     """Also return the raw U-channel logits when rendering whole images (memory-heavy; training always uses them)."""
     clip_model: str = "ViT-B-16"
@@ -221,6 +229,22 @@ class Cues3DModel(NerfactoModel):
         groups = super().get_param_groups()
         groups["instance_field"] = list(self.instance_field.parameters())
         return groups
+
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        callbacks = super().get_training_callbacks(training_callback_attributes)
+        if self.config.random_background_steps > 0:
+            callbacks.append(TrainingCallback(where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                                              update_every_num_iters=1, func=self.set_training_background))
+        return callbacks
+
+    def set_training_background(self, step: int) -> None:
+        """Random background before ``random_background_steps``, ``background_color`` from then on.
+
+        Set from the step on every iteration, so a run resumed on either side of the switch trains as an
+        uninterrupted one would; outside training (eval, viewer, ns-render) the renderer keeps ``background_color``.
+        """
+        warm = step < self.config.random_background_steps
+        self.renderer_rgb.background_color = "random" if warm else self.config.background_color
 
     # ------------------------------------------------------------------ rendering
     def _instance_positions(self, ray_samples: RaySamples) -> Tensor:

@@ -368,3 +368,35 @@ def test_depth_methods_share_parameters_and_the_default_is_nerfactos_median_wher
     assert not torch.equal(ours["depth"][~opaque], nerfacto["depth"][~opaque])  # the readout does change those
     assert bool((ours["depth"] <= nerfacto["depth"] + 1e-6).all())
     assert bool((conditional["depth"] <= nerfacto["depth"] + 1e-6).all())
+
+
+def test_random_background_warmup_switches_at_its_step_and_on_resume(pipeline):
+    """--pipeline.model.random-background-steps N: random background for steps < N, background-color from N on,
+    decided from the step each iteration (a resume on either side of N trains as an uninterrupted run would)."""
+    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+
+    model = pipeline.model
+    before = TrainingCallbackLocation.BEFORE_TRAIN_ITERATION
+    default_callbacks = len(model.get_training_callbacks(None))
+    assert model.config.random_background_steps == 0  # the model's default is Nerfacto's
+    assert model.renderer_rgb.background_color == model.config.background_color == "last_sample"
+    model.config.random_background_steps = 5
+    try:
+        callbacks = model.get_training_callbacks(None)
+        assert len(callbacks) == default_callbacks + 1
+        switch = callbacks[-1]
+        seen = {}
+        for step in (0, 4, 5, 999, 3, 6):  # 3 after 999: a run resumed before the switch
+            switch.run_callback_at_location(step, before)
+            seen[step] = model.renderer_rgb.background_color
+        assert seen == {0: "random", 4: "random", 5: "last_sample", 999: "last_sample", 3: "random", 6: "last_sample"}
+        # while random, the RGB loss sees a random colour behind every ray that is not opaque (Nerfacto's rule)
+        switch.run_callback_at_location(0, before)
+        pred, gt = torch.full((4, 3), 0.2), torch.full((4, 3), 0.2)
+        acc = torch.tensor([[1.0], [0.0], [0.5], [1.0]])
+        blended, target = model.renderer_rgb.blend_background_for_loss_computation(pred, acc, gt)
+        assert torch.equal(blended[[0, 3]], pred[[0, 3]]) and torch.equal(target, gt)
+        assert not torch.equal(blended[1], pred[1])
+    finally:
+        model.config.random_background_steps = 0
+        model.renderer_rgb.background_color = model.config.background_color
