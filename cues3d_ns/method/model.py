@@ -165,11 +165,11 @@ class Cues3DModelConfig(NerfactoModelConfig):
     # everywhere lowered the rendered AP25 (mean -2.6 over three resumed pairs).
     depth_method: Literal["median", "median-else-conditional", "conditional-median"] = "median-else-conditional"
     """Depth output: 'median' (Nerfacto's: where the accumulated weight reaches 0.5, else the last sample), 'conditional-median' (where it reaches half the ray's own accumulation) or 'median-else-conditional' (the first where the ray reaches 0.5, the second elsewhere)."""
-    # Beyond Nerfacto (README "A random-background warm-up", session 29): at cues3d-tiny's budget two training seeds
-    # in three let the radiance field settle early on a "skybox" - transparent rays that take their colour from the
-    # last sample, walls rendered metres behind - and random background throughout, which forbids it, costs ~2.9 dB
-    # and the labels (session 25). Only at the start, it steers the field onto the surfaces; the rest of the run fits
-    # with background_color as usual.
+    # Beyond Nerfacto, an option (README "Geometry across training seeds", session 29): at cues3d-tiny's budget two
+    # training seeds in three let the radiance field settle early on a "skybox" (transparent rays that take their
+    # colour from the last sample, walls rendered metres behind); random background forbids it. Only at the start,
+    # it makes the depth seed-proof (seed 1 at step 999: within 10 cm 28 -> 56 %), yet 500 steps of it cost the
+    # colour as much as a whole run of it (-2.9 dB) and the labels (rendered AP50 -10.5 over two seeds): 0 stays.
     random_background_steps: int = 0
     """Train with Nerfacto's random background (every ray must end on a surface) for the first this-many steps, then with background-color; 0 = off (Nerfacto)."""
     output_instance_logits: bool = False
