@@ -291,6 +291,28 @@ def test_logit_scale_benchmark_prints_its_table(trained):
     assert int(rows[2][1]) == int(rows[0][1]) + int(rows[1][1])
 
 
+def test_pose_drift_benchmark_reads_the_checkpoints_camera_optimizer(trained):
+    """The README's `python benchmarks/pose_drift.py --load-config RUN/config.yml` on the tiny run: one row per
+    quantity over the 10 training cameras, and its mean rotation is that of the last checkpoint's pose_adjustment."""
+    run_dir, _ = trained
+    proc = run([sys.executable, BENCHMARKS / "pose_drift.py", "--load-config", run_dir / "config.yml"])
+    assert "camera optimizer SO3xR3, step 7, 10 training cameras" in proc.stdout
+    rows = {line.split("|")[0].strip(): [float(x) for x in line.split("|")[1:]] for line in proc.stdout.splitlines()
+            if "|" in line and line.split("|")[1].strip().replace(".", "").isdigit()}
+    assert set(rows) == {"rotation (deg)", "rotation x focal (px)", "translation (cm)",
+                         "rotation less the common part (deg)", "common rotation (deg)"}
+    for name, values in rows.items():
+        assert all(v >= 0 for v in values)
+        if len(values) == 4:
+            mean, median, p90, largest = values
+            assert median <= p90 <= largest + 1e-3 and mean <= largest + 1e-3
+    ckpt = torch.load(run_dir / "nerfstudio_models" / "step-000000007.ckpt", map_location="cpu", weights_only=False)
+    adjustment = next(v for k, v in ckpt["pipeline"].items() if k.endswith("camera_optimizer.pose_adjustment"))
+    angle = np.degrees(adjustment[:, 3:].norm(dim=1).numpy())
+    assert rows["rotation (deg)"][0] == pytest.approx(angle.mean(), abs=6e-4)  # printed to 3 decimals
+    assert rows["rotation (deg)"][3] == pytest.approx(angle.max(), abs=6e-4)
+
+
 def test_rendered_protocol_benchmark_swaps_labels_and_depth_for_gt(trained, scene, tmp_path):
     """The README's `python benchmarks/rendered_protocol.py --load-config RUN/config.yml --per-object` on the tiny
     run: the four label/depth rows in order, AP <= AP50 <= AP25, a per-object table, and its first row is
