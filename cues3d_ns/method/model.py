@@ -170,6 +170,9 @@ class Cues3DModelConfig(NerfactoModelConfig):
     # colour from the last sample, walls rendered metres behind); random background forbids it. Only at the start,
     # it makes the depth seed-proof (seed 1 at step 999: within 10 cm 28 -> 56 %), yet 500 steps of it cost the
     # colour as much as a whole run of it (-2.9 dB) and the labels (rendered AP50 -10.5 over two seeds): 0 stays.
+    # The colour cost is the camera optimizer's: a forced-opaque start turns the training cameras 2-3x more, and the
+    # held-out views are rendered at their given poses; with --pipeline.model.camera-optimizer.mode off 150 steps
+    # cost nothing (README "The colour cost of a forced-opaque start", session 30). Off is right only for exact poses.
     random_background_steps: int = 0
     """Train with Nerfacto's random background (every ray must end on a surface) for the first this-many steps, then with background-color; 0 = off (Nerfacto)."""
     output_instance_logits: bool = False
